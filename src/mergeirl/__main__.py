@@ -1,0 +1,3 @@
+from mergeirl.cli import main
+
+raise SystemExit(main())

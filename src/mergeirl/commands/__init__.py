@@ -1,0 +1,1 @@
+"""Sub-commands of ``mergeirl``: each module has ``HELP``, ``add_arguments`` and ``main``."""
