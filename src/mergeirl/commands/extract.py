@@ -1,0 +1,54 @@
+"""``mergeirl extract INPUT... --run DIR``: NGSIM files -> trajectories and MDP (thesis Ch. 2)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+HELP = "read NGSIM files; write car A's trajectories, the MDP and extract.json to a run folder"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="NGSIM native text or combined csv files (.gz allowed)")
+    parser.add_argument("--run", required=True, metavar="DIR", help="run folder to write")
+    parser.add_argument("--lane", type=int, default=6, help="car A's lane (default 6)")
+    parser.add_argument("--location", default="i-80",
+                        help="Location kept from a combined csv (default i-80)")
+    parser.add_argument("--statespace", default="thesis", metavar="NAME|FILE.toml",
+                        help="thesis (default), fine, or a TOML file of bin edges")
+    parser.add_argument("--default-length", type=float, default=14.0, metavar="FT",
+                        help="leader length used where NGSIM gives 0 (default 14 ft)")
+    parser.add_argument("--samples", type=int, default=1000,
+                        help="transition-model samples per state and action (default 1000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the transition model")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def summary_table(s: dict[str, Any]) -> str:
+    """The extract summary as a short aligned table."""
+    n_states = len(s["frames_per_state"])
+    rows = [("rows read", s["rows_read"]),
+            ("duplicates dropped", s["duplicates_dropped"]),
+            (f"lane {s['config']['lane']} rows", s["lane_rows"])]
+    rows += [(f"dropped: {k}", v) for k, v in s["dropped"].items()]
+    rows += [("car-A frames", s["frames"]), ("vehicles", s["vehicles"]),
+             ("trajectories", s["trajectories"]),
+             ("states visited", f"{s['states_visited']} / {n_states}")]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v:>12,}" if isinstance(v, int) else
+                     f"  {k:<{width}}  {v:>12}" for k, v in rows)
+
+
+def main(args: argparse.Namespace) -> int:
+    from mergeirl.extract import extract_run
+    from mergeirl.runfolder import EXTRACT_JSON
+
+    summary = extract_run(args.inputs, args.run, lane=args.lane, location=args.location,
+                          statespace=args.statespace, default_length=args.default_length,
+                          n_samples=args.samples, seed=args.seed,
+                          progress=not args.no_progress)
+    print(summary_table(summary))
+    print(Path(args.run) / EXTRACT_JSON)
+    return 0

@@ -1,0 +1,89 @@
+"""``mergeirl sections RUN``: find car A's task sections along the road (thesis Ch. 3)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from mergeirl.errors import InputError
+
+HELP = "find the task sections (split-merge or optimal segmentation) and write sections.json"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mergeirl.sections import DELTA, EPSILON, MIN_LENGTH_FT
+
+    parser.add_argument("run", metavar="RUN", help="run folder (with trajectories.parquet, mdp.json)")
+    parser.add_argument("--method", choices=("splitmerge", "segment"), default="splitmerge",
+                        help="thesis split-merge clustering (default) or optimal segmentation")
+    parser.add_argument("--epsilon", type=float, default=EPSILON,
+                        help=f"split-merge: split threshold (default {EPSILON})")
+    parser.add_argument("--delta", type=float, default=DELTA,
+                        help=f"split-merge: merge threshold (default {DELTA})")
+    parser.add_argument("--unseen", choices=("drop", "zero", "pairs"), default="drop",
+                        help="split-merge: how Eq 3.1 treats states unseen on one side (default drop)")
+    parser.add_argument("--min-length", type=float, default=MIN_LENGTH_FT, metavar="FT",
+                        help=f"split-merge adjustment: shortest section (default {MIN_LENGTH_FT:g} ft)")
+    parser.add_argument("--min-support", type=int, default=None, metavar="N",
+                        help="split-merge adjustment: fewest state-action pairs "
+                             "(default n_states * n_actions)")
+    parser.add_argument("--max-sections", type=int, default=8, metavar="K",
+                        help="segment: largest number of sections tried (default 8)")
+    parser.add_argument("--criterion", choices=("heldout", "bic"), default="heldout",
+                        help="segment: how the number of sections is chosen (default heldout)")
+    parser.add_argument("--folds", type=int, default=5,
+                        help="segment: vehicle folds for the held-out score (default 5)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the fold assignment")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _table(bounds: list[list[float]], support: list[int]) -> list[str]:
+    lines = [f"  {'#':>2}  {'lo ft':>8}  {'hi ft':>8}  {'length':>8}  {'support':>9}"]
+    for i, ((lo, hi), n) in enumerate(zip(bounds, support, strict=True)):
+        lines.append(f"  {i:>2}  {lo:>8.1f}  {hi:>8.1f}  {hi - lo:>8.1f}  {n:>9d}")
+    return lines
+
+
+def format_result(res: dict[str, Any]) -> str:
+    """The printed summary of a ``sections.json`` dict: raw and final tables, scores."""
+    out: list[str] = []
+    if res["method"] == "splitmerge":
+        cfg = res["config"]
+        out.append(f"split-merge (epsilon {cfg['epsilon']}, delta {cfg['delta']}, unseen "
+                   f"states: {cfg['unseen']}; stop: {res['scores']['stop']} after "
+                   f"{len(res['scores']['rounds'])} rounds)")
+        out.append(f"raw clusters (Table 3.1 analogue): {len(res['raw_bounds'])}")
+        out += _table(res["raw_bounds"], res["raw_support"])
+        adj = cfg["adjust"]
+        out.append(f"sections after adjustment (Table 3.2 analogue; min length "
+                   f"{adj['min_length_ft']:g} ft, min support {adj['min_support']}, into "
+                   f"{adj['into']}): {len(res['bounds'])}")
+        out += _table(res["bounds"], res["support"])
+    else:
+        cfg = res["config"]
+        out.append(f"optimal segmentation ({cfg['criterion']} score, {cfg['n_folds']} vehicle "
+                   f"folds): {len(res['bounds'])} sections")
+        out += _table(res["bounds"], res["support"])
+        out.append(f"  {'K':>2}  {'score':>14}  {'log-lik':>14}  inner bounds")
+        for k, v in res["scores"].items():
+            mark = "*" if int(k) == cfg["k"] else " "
+            inner = ", ".join(f"{b[0]:g}" for b in res["bounds_by_k"][k][1:])
+            out.append(f"{mark} {k:>2}  {v:>14.1f}  {res['loglik_by_k'][k]:>14.1f}  {inner}")
+    return "\n".join(out)
+
+
+def main(args: argparse.Namespace) -> int:
+    from mergeirl.runfolder import SECTIONS_JSON, require_run
+    from mergeirl.sections import sections_run
+
+    if args.folds < 2:
+        raise InputError(f"--folds: must be at least 2, got {args.folds}")
+    run = require_run(args.run)
+    res = sections_run(run, method=args.method, epsilon=args.epsilon, delta=args.delta,
+                       unseen=args.unseen, min_length_ft=args.min_length,
+                       min_support=args.min_support, max_sections=args.max_sections,
+                       criterion=args.criterion, n_folds=args.folds, seed=args.seed,
+                       progress=not args.quiet)
+    print(format_result(res))
+    print(run / SECTIONS_JSON)
+    return 0

@@ -1,0 +1,324 @@
+"""How well the fitted model predicts vehicles it never saw, against baselines and the truth.
+
+The vehicles of a run are split, seeded, into training and held-out sets (by vehicle, so
+no held-out car contributes a single frame to any fit).  Every model that is scored is
+fitted on the training vehicles only:
+
+* ``model`` -- the multitask IRL fit, one task per section (thesis Ch. 4), refitted with the
+  run's method and options;
+* ``pooled`` -- one shared IRL policy for the whole road (a single task, 0-1200 ft): the
+  "no tasks" hypothesis the thesis argues against;
+* ``empirical`` -- per-section, per-state action frequencies with Dirichlet smoothing
+  (behaviour cloning, no rewards);
+* ``uniform`` -- every action 1/A.
+
+Scores on the held-out frames that lie on the road: log-likelihood per step
+(mean log pi_m(a|s)) and action accuracy (argmax_a pi_m(a|s) == observed a).  With a
+simulator's ``truth.json``: the true policies' score on the same held-out frames, the
+policy error (visit-weighted Hellinger distance, Eq 3.1, between fitted and true policies
+at each visited state, matched by road position) and the section-bound error.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mergeirl.errors import InputError
+from mergeirl.io import read_json, write_json
+from mergeirl.mdp import MDP
+from mergeirl.runfolder import (
+    EVALUATION_JSON,
+    SUMMARY_JSON,
+    load_bounds,
+    load_mdp,
+    load_trajectories,
+    require_run,
+)
+from mergeirl.tasks import check_bounds, section_of, task_counts, whole_road
+
+# Probabilities are floored here before the log so that a policy that gives an observed
+# action probability 0 scores a large finite penalty instead of -inf (JSON has no -inf).
+PROB_FLOOR = 1e-300
+
+
+def heldout_split(traj: pd.DataFrame, fraction: float = 0.2, seed: int = 0
+                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(train, test) frames, split by vehicle: ``fraction`` of the vehicles (at least one,
+    at most all but one) drawn without replacement with ``numpy.random.default_rng(seed)``."""
+    if not 0.0 < fraction < 1.0:
+        raise InputError(f"fraction: must be between 0 and 1, got {fraction}")
+    vehicles = np.unique(traj["vehicle"].to_numpy())
+    if vehicles.size < 2:
+        raise InputError(f"held-out split needs at least 2 vehicles, the data has {vehicles.size}")
+    n_test = int(np.clip(round(fraction * vehicles.size), 1, vehicles.size - 1))
+    rng = np.random.default_rng(seed)
+    test_ids = rng.choice(vehicles, size=n_test, replace=False)
+    is_test = np.isin(traj["vehicle"].to_numpy(), test_ids)
+    return traj.loc[~is_test].reset_index(drop=True), traj.loc[is_test].reset_index(drop=True)
+
+
+def uniform_policy(n_tasks: int, n_states: int, n_actions: int) -> np.ndarray:
+    """pi(a|s) = 1/A everywhere."""
+    return np.full((n_tasks, n_states, n_actions), 1.0 / n_actions)
+
+
+def empirical_policy(N: np.ndarray, smoothing: float = 1.0) -> np.ndarray:
+    """Behaviour cloning: the posterior mean of pi_m(.|s) under a symmetric Dirichlet(smoothing)
+    prior given the counts ``N`` (M, S, A), i.e. (N + smoothing) / (N_s + A smoothing)."""
+    if smoothing <= 0:
+        raise InputError(f"smoothing: must be positive, got {smoothing}")
+    N = np.asarray(N, dtype=np.float64)
+    return (N + smoothing) / (N.sum(axis=-1, keepdims=True) + N.shape[-1] * smoothing)
+
+
+def score_policy(policy: np.ndarray, test: pd.DataFrame, bounds: Any) -> dict[str, float | int]:
+    """Log-likelihood per step and action accuracy of ``policy`` (M, S, A) over the frames
+    of ``test`` that lie in one of ``bounds``' sections (frames off the road feed no task).
+
+    Ties in the argmax go to the lowest action index.  With no scored frame both scores
+    are NaN and ``steps`` is 0.
+    """
+    b = check_bounds(bounds)
+    policy = np.asarray(policy, dtype=np.float64)
+    if policy.ndim != 3 or policy.shape[0] != b.shape[0]:
+        raise InputError(f"policy has shape {policy.shape}, expected ({b.shape[0]}, S, A)")
+    m = section_of(test["y"].to_numpy(), b)
+    keep = m >= 0
+    m = m[keep]
+    s = test["state"].to_numpy()[keep].astype(np.int64)
+    a = test["action"].to_numpy()[keep].astype(np.int64)
+    steps = int(m.size)
+    if steps == 0:
+        return {"loglik_per_step": float("nan"), "accuracy": float("nan"), "steps": 0}
+    rows = policy[m, s]
+    p = rows[np.arange(steps), a]
+    return {
+        "loglik_per_step": float(np.mean(np.log(np.maximum(p, PROB_FLOOR)))),
+        "accuracy": float(np.mean(rows.argmax(axis=1) == a)),
+        "steps": steps,
+    }
+
+
+def hellinger(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hellinger distance (Eq 3.1) between distributions along the last axis, in [0, 1]."""
+    bc = np.sum(np.sqrt(np.asarray(p) * np.asarray(q)), axis=-1)
+    return np.sqrt(np.clip(1.0 - bc, 0.0, 1.0))
+
+
+def policy_error(policy: np.ndarray, bounds: Any, true_policy: np.ndarray, true_bounds: Any,
+                 traj: pd.DataFrame) -> float:
+    """Visit-weighted mean Hellinger distance between fitted and true policies.
+
+    Each frame of ``traj`` on the road is one visit at (y, state): it compares the fitted
+    policy of the section holding y with the true policy of the true section holding y at
+    that state, so sections are matched by position, frame-weighted, whatever their number.
+    """
+    b, tb = check_bounds(bounds), check_bounds(true_bounds)
+    y = traj["y"].to_numpy()
+    m, mt = section_of(y, b), section_of(y, tb)
+    keep = (m >= 0) & (mt >= 0)
+    if not keep.any():
+        return float("nan")
+    s = traj["state"].to_numpy()[keep].astype(np.int64)
+    # Distances per distinct (fitted section, true section, state), weighted by visits.
+    key = np.stack([m[keep], mt[keep], s], axis=1)
+    uniq, weight = np.unique(key, axis=0, return_counts=True)
+    d = hellinger(np.asarray(policy)[uniq[:, 0], uniq[:, 2]], np.asarray(true_policy)[uniq[:, 1], uniq[:, 2]])
+    return float(np.sum(weight * d) / np.sum(weight))
+
+
+def bound_error(bounds: Any, true_bounds: Any) -> dict[str, Any]:
+    """Section-bound error: max over fitted inner bounds of the distance (ft) to the nearest
+    true inner bound (None when either side has no inner bound), and the count difference."""
+    b, tb = check_bounds(bounds), check_bounds(true_bounds)
+    inner, true_inner = b[1:, 0], tb[1:, 0]
+    err = None
+    if inner.size and true_inner.size:
+        err = float(np.max(np.min(np.abs(inner[:, None] - true_inner[None, :]), axis=1)))
+    elif not inner.size and not true_inner.size:
+        err = 0.0
+    return {"bound_error_ft": err, "count_difference": int(b.shape[0] - tb.shape[0]),
+            "fitted_bounds": b.tolist(), "true_bounds": tb.tolist()}
+
+
+def load_truth(path: Path | str) -> dict[str, np.ndarray]:
+    """``bounds`` (M, 2) and ``policies`` (M, S, A) from a simulator's ``truth.json``."""
+    path = Path(path)
+    data = read_json(path)
+    for key in ("bounds", "policies"):
+        if key not in data:
+            raise InputError(f"{path}: no '{key}'")
+    try:
+        bounds = check_bounds(data["bounds"])
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    policies = np.asarray(data["policies"], dtype=np.float64)
+    if policies.ndim != 3 or policies.shape[0] != bounds.shape[0]:
+        raise InputError(f"{path}: 'policies' must be sections x states x actions, got shape "
+                         f"{policies.shape} for {bounds.shape[0]} sections")
+    if not np.allclose(policies.sum(axis=-1), 1.0, atol=1e-6):
+        raise InputError(f"{path}: 'policies' rows must sum to 1")
+    return {"bounds": bounds, "policies": policies}
+
+
+Fitter = Callable[..., Any]
+
+
+def _default_fitter(method: str, N: np.ndarray, n_traj: np.ndarray, mdp: MDP, **options: Any) -> Any:
+    from mergeirl.inference import fit
+
+    return fit(method, N, n_traj, mdp, **options)
+
+
+def _summary_of(result: Any) -> dict[str, Any]:
+    summary = getattr(result, "summary", None)
+    return dict(summary()) if callable(summary) else {}
+
+
+def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.ndarray] | None = None,
+             fraction: float = 0.2, seed: int = 0, method: str = "mcmc", smoothing: float = 1.0,
+             fitter: Fitter | None = None, progress: bool = True, **fit_options: Any) -> dict[str, Any]:
+    """Split ``traj`` by vehicle, fit the model (per section) and the pooled model (whole road)
+    on the training vehicles with ``method`` and ``fit_options``, and score them, the
+    empirical and uniform baselines (and, with ``truth``, the true policies) on the held-out
+    vehicles.  ``fitter(method, N, n_traj, mdp, **options)`` defaults to
+    :func:`mergeirl.inference.fit`.  Returns the content of ``evaluation.json``.
+    """
+    fitter = fitter or _default_fitter
+    b = check_bounds(bounds)
+    S, A = mdp.n_states, mdp.n_actions
+    train, test = heldout_split(traj, fraction, seed)
+    say = _say if progress else (lambda *_: None)
+
+    N, n_traj = task_counts(train, b, S, A)
+    say(f"evaluate: fitting {method} on {train['vehicle'].nunique()} training vehicles "
+        f"({b.shape[0]} sections)")
+    t0 = time.perf_counter()
+    model = fitter(method, N, n_traj, mdp, progress=progress, **fit_options)
+    t_model = time.perf_counter() - t0
+
+    road = whole_road()
+    N1, n1 = task_counts(train, road, S, A)
+    say(f"evaluate: fitting the pooled {method} model (one task, whole road)")
+    t0 = time.perf_counter()
+    pooled = fitter(method, N1, n1, mdp, progress=progress, **fit_options)
+    t_pooled = time.perf_counter() - t0
+
+    policies: dict[str, tuple[np.ndarray, np.ndarray]] = {
+        "model": (np.asarray(model.policy), b),
+        "model_policy_mean": (np.asarray(model.policy_mean), b),
+        "pooled": (np.asarray(pooled.policy), road),
+        "empirical": (empirical_policy(N, smoothing), b),
+        "uniform": (uniform_policy(b.shape[0], S, A), b),
+    }
+    if truth is not None:
+        policies["truth"] = (truth["policies"], truth["bounds"])
+        if truth["policies"].shape[1:] != (S, A):
+            raise InputError(f"truth policies have {truth['policies'].shape[1:]} states x actions, "
+                             f"the run's MDP has {(S, A)}")
+    scores = {name: score_policy(pol, test, pb) for name, (pol, pb) in policies.items()}
+    steps = {sc["steps"] for name, sc in scores.items() if name != "truth"}
+    if steps == {0}:
+        raise InputError("held-out vehicles have no frames on the road: nothing to score")
+
+    out: dict[str, Any] = {
+        "heldout": {name: sc["loglik_per_step"] for name, sc in scores.items()},
+        "accuracy": {name: sc["accuracy"] for name, sc in scores.items()},
+        "steps": {name: sc["steps"] for name, sc in scores.items()},
+        "truth": None,
+        "split": {
+            "by": "vehicle",
+            "fraction": fraction,
+            "seed": seed,
+            "train_vehicles": int(train["vehicle"].nunique()),
+            "test_vehicles": int(test["vehicle"].nunique()),
+            "train_frames": int(len(train)),
+            "test_frames": int(len(test)),
+            "test_vehicle_ids": np.unique(test["vehicle"].to_numpy()).tolist(),
+        },
+        "method": method,
+        "fit_options": {k: v for k, v in fit_options.items()},
+        "smoothing": smoothing,
+        "bounds": b.tolist(),
+        "fits": {
+            "model": {"seconds": t_model, **_summary_of(model)},
+            "pooled": {"seconds": t_pooled, **_summary_of(pooled)},
+        },
+    }
+    if truth is not None:
+        errs = {name: policy_error(pol, pb, truth["policies"], truth["bounds"], traj)
+                for name, (pol, pb) in policies.items() if name not in ("truth",)}
+        gap = None
+        h = out["heldout"]
+        if np.isfinite(h["truth"]) and h["truth"] != 0:
+            gap = (h["truth"] - h["model"]) / abs(h["truth"])
+        out["truth"] = {
+            "policy_error": errs,
+            "relative_gap_to_truth": gap,
+            **bound_error(b, truth["bounds"]),
+        }
+    return out
+
+
+def _say(msg: str) -> None:
+    import sys
+
+    sys.stderr.write(msg + "\n")
+    sys.stderr.flush()
+
+
+def fit_settings_of(run: Path) -> tuple[str | None, dict[str, Any]]:
+    """The method and fit options recorded in the run's ``summary.json`` (None, {} when absent)."""
+    path = run / SUMMARY_JSON
+    if not path.exists():
+        return None, {}
+    summary = read_json(path)
+    opts = summary.get("options") or summary.get("config") or {}
+    return summary.get("method"), {k: v for k, v in opts.items() if k != "method"}
+
+
+def evaluate_run(run: Path | str, *, truth: Path | str | None = None, fraction: float = 0.2,
+                 seed: int = 0, method: str | None = None, progress: bool = True,
+                 **fit_options: Any) -> dict[str, Any]:
+    """:func:`evaluate` on a run folder; writes ``evaluation.json`` and returns its content.
+
+    ``method`` and ``fit_options`` default to those of the run's ``summary.json`` (the
+    ``infer`` stage's), else ``mcmc`` with its defaults.
+    """
+    run = require_run(run)
+    traj = load_trajectories(run)
+    mdp = load_mdp(run)
+    bounds = load_bounds(run)
+    recorded_method, recorded = fit_settings_of(run)
+    if method is None:
+        method = recorded_method or "mcmc"
+        options = {**recorded, **fit_options}
+    else:
+        options = {**(recorded if method == recorded_method else {}), **fit_options}
+    options.pop("progress", None)
+    truth_arrays = load_truth(truth) if truth is not None else None
+    out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, seed=seed,
+                   method=method, progress=progress, **options)
+    if truth is not None:
+        out["truth"]["file"] = str(truth)
+    out["config"] = {"fraction": fraction, "seed": seed, "method": method,
+                     "truth": str(truth) if truth is not None else None, **options}
+    write_json(run / EVALUATION_JSON, _finite(out))
+    return out
+
+
+def _finite(obj: Any) -> Any:
+    """NaN/inf -> None so that the JSON is valid (``write_json`` refuses NaN)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not np.isfinite(obj):
+        return None
+    return obj

@@ -1,0 +1,163 @@
+"""The extract stage: NGSIM files -> car A's trajectories and the tabular MDP (thesis Ch. 2).
+
+:func:`extract_run` reads the files (:func:`mergeirl.ngsim.read_frames`), builds car A's
+frames with their leader (:func:`mergeirl.features.car_a_frames`), discretises them with a
+:class:`~mergeirl.statespace.StateSpace` (Tables 2.1/2.2), samples the transition model
+(Fig 2.5, :func:`mergeirl.dynamics.transition_model`) and writes a run folder:
+
+* ``trajectories.parquet`` -- one row per car-A frame, columns
+  :data:`mergeirl.runfolder.TRAJECTORY_COLUMNS`;
+* ``mdp.npz`` (T, gamma, dt, bin edges) and ``mdp.json`` (state space, provenance);
+* ``extract.json`` -- what was read and dropped, and the frames per state (coverage).
+
+Everything is read and computed before the first file is written, so a failure leaves
+the run folder as it was.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mergeirl import __version__, runfolder
+from mergeirl.errors import InputError
+from mergeirl.features import car_a_frames
+from mergeirl.io import save_npz, write_json, write_parquet
+from mergeirl.mdp import DT
+from mergeirl.ngsim import read_frames
+from mergeirl.statespace import StateSpace
+from mergeirl.statespace import get as get_statespace
+
+#: The frames-table columns the extract stage needs.
+READ_COLUMNS = ("vehicle", "frame", "local_y", "length", "vel", "acc", "lane", "preceding",
+                "space_headway")
+
+
+def _check(lane: int, default_length: float, n_samples: int, gamma: float) -> None:
+    if not default_length > 0:
+        raise InputError(f"--default-length: must be > 0 ft, got {default_length}")
+    if int(n_samples) < 1:
+        raise InputError(f"--samples: must be at least 1, got {n_samples}")
+    if not 0 < gamma < 1:
+        raise InputError(f"gamma: must be in (0, 1), got {gamma}")
+    if int(lane) != lane:
+        raise InputError(f"--lane: must be a whole number, got {lane}")
+
+
+def _statespace(spec: str | StateSpace | None) -> StateSpace:
+    return spec if isinstance(spec, StateSpace) else get_statespace(spec)
+
+
+def label(car: pd.DataFrame, ss: StateSpace) -> pd.DataFrame:
+    """Car-A frames with their discrete ``state`` and ``action`` (Tables 2.1/2.2) added,
+    columns in :data:`~mergeirl.runfolder.TRAJECTORY_COLUMNS` order."""
+    out = car.copy()
+    out["state"] = ss.state_of(out["gap"].to_numpy(), out["relvel"].to_numpy())
+    out["action"] = ss.action_of(out["accel"].to_numpy())
+    return out[list(runfolder.TRAJECTORY_COLUMNS)]
+
+
+def extract_run(inputs: Sequence[Path | str], run: Path | str, *, lane: int = 6,
+                location: str = "i-80", statespace: str | StateSpace = "thesis",
+                default_length: float = 14.0, n_samples: int = 1000, seed: int = 0,
+                gamma: float = 0.99, progress: bool = True) -> dict[str, Any]:
+    """Extract car A's trajectories and the MDP from NGSIM files into the run folder ``run``.
+
+    ``inputs`` are native or combined-csv NGSIM files (see :mod:`mergeirl.ngsim`; csv rows
+    are kept for ``location``); car A is every vehicle in ``lane`` with a leader
+    (:mod:`mergeirl.features`, gap with ``default_length`` for zero lengths).  The transition
+    model takes ``n_samples`` samples per (state, action) with ``seed`` (Fig 2.5, dt = 0.1 s).
+    Returns the content written to ``extract.json``: rows_read, lane_rows,
+    duplicates_dropped, dropped (by reason), vehicles, trajectories, frames,
+    frames_per_state, states_visited, config.
+    """
+    t_start = time.perf_counter()
+    files = [Path(p) for p in inputs]
+    if not files:
+        raise InputError("extract: give at least one input file")
+    for p in files:
+        if not p.exists():
+            raise InputError(f"{p}: file not found")
+        if not p.is_file():
+            raise InputError(f"{p}: not a file")
+    run = Path(run)
+    if run.exists() and not run.is_dir():
+        raise InputError(f"{run}: exists and is not a folder")
+    _check(lane, default_length, n_samples, gamma)
+    ss = _statespace(statespace)
+    lane, n_samples, seed = int(lane), int(n_samples), int(seed)
+
+    frames, stats = read_frames(files, location=location, columns=READ_COLUMNS,
+                                progress=progress)
+    t_read = time.perf_counter()
+    lane_rows = int((frames["lane"].to_numpy() == lane).sum())
+    if lane_rows == 0:
+        lanes = np.unique(frames["lane"].to_numpy())
+        raise InputError(f"{files[0]}: no rows in lane {lane} (lanes found: "
+                         f"{', '.join(map(str, lanes[:20]))})")
+    car, dropped = car_a_frames(frames, lane=lane, default_length=default_length)
+    del frames
+    if car.empty:
+        raise InputError(f"{files[0]}: no lane-{lane} frame has a leader in the same frame "
+                         f"(dropped: {dropped})")
+    traj = label(car, ss)
+    t_features = time.perf_counter()
+
+    from mergeirl.dynamics import transition_model  # imported late: a heavy, separate stage
+
+    T = transition_model(ss, traj["gap"].to_numpy(), traj["relvel"].to_numpy(),
+                         n_samples=n_samples, seed=seed, dt=DT)
+    t_dynamics = time.perf_counter()
+
+    config = {"inputs": [str(p) for p in files], "lane": lane, "location": location,
+              "statespace": ss.name, "default_length": float(default_length),
+              "n_samples": n_samples, "seed": seed, "gamma": float(gamma), "dt": DT}
+    per_state = np.bincount(traj["state"].to_numpy(), minlength=ss.n_states)
+    summary: dict[str, Any] = {
+        "rows_read": stats.rows_read,
+        "rows_scanned": stats.rows_scanned,
+        "lane_rows": lane_rows,
+        "duplicates_dropped": stats.duplicates_dropped,
+        "duplicates_differing": stats.duplicates_differing,
+        "dropped": dropped,
+        "vehicles": int(traj["vehicle"].nunique()),
+        "trajectories": int(traj["trajectory"].nunique()),
+        "frames": int(len(traj)),
+        "frames_per_state": per_state.tolist(),
+        "states_visited": int((per_state > 0).sum()),
+        "frames_per_action": np.bincount(traj["action"].to_numpy(),
+                                         minlength=ss.n_actions).tolist(),
+        "formats": list(stats.formats),
+        "periods": list(stats.periods),
+        "id_stride": stats.id_stride,
+        "config": config,
+    }
+    mdp_meta = {"statespace": ss.to_dict(), "gamma": float(gamma), "dt": DT,
+                "n_samples": n_samples, "seed": seed, "inputs": config["inputs"], "lane": lane,
+                "location": location, "default_length": float(default_length),
+                "frames": int(len(traj))}
+
+    run.mkdir(parents=True, exist_ok=True)
+    write_parquet(run / runfolder.TRAJECTORIES, traj,
+                  metadata={"mergeirl_config": _json(config)})
+    save_npz(run / runfolder.MDP_NPZ, T=T, gamma=np.float64(gamma), dt=np.float64(DT),
+             gap_edges=ss.gap_edges, relvel_edges=ss.relvel_edges, accel_edges=ss.accel_edges,
+             frames_per_state=per_state)
+    write_json(run / runfolder.MDP_JSON, mdp_meta)
+    summary["seconds"] = {"read": round(t_read - t_start, 3),
+                          "features": round(t_features - t_read, 3),
+                          "dynamics": round(t_dynamics - t_features, 3),
+                          "total": round(time.perf_counter() - t_start, 3)}
+    write_json(run / runfolder.EXTRACT_JSON, summary)
+    return {**summary, "mergeirl_version": __version__}
+
+
+def _json(obj: Any) -> str:
+    import json
+
+    return json.dumps(obj, sort_keys=True)

@@ -1,0 +1,760 @@
+"""Likelihood weighting for the multitask IRL model (thesis Figs 4.4-4.6), streamed.
+
+Fig 4.4 keeps all K samples (500,000 x 3 x 154 x 7 floats, about 13 GB) and normalises the
+weights at the end.  Here the K samples are cut into fixed blocks of ``block_size``; block b
+draws its randomness from ``numpy.random.SeedSequence(seed, spawn_key=(b,))`` (the b-th child
+of ``SeedSequence(seed).spawn``) and returns sufficient statistics with its own log-sum-exp
+shift: the largest log weight, ``sum exp(lw - max)`` and its square, the weighted sums of
+rho, rho^2, pi, c, c^2, beta, alpha, and its few heaviest samples.  Blocks are folded into
+the running total strictly in block order, so memory does not grow with K and the numbers
+are bit-identical whatever the batch size, thread count or Dask cluster.
+
+One sample (Fig 4.5, WeightedMCSample), drawn in a compiled kernel:
+beta ~ Exp(eta_beta); alpha[s] ~ Exp(eta_alpha); per task c_m ~ Exp(beta) and
+rho_m[s, :] ~ Dir(alpha[s] 1) (gammas in log space: exact for tiny alpha); Q_m exact by
+policy iteration (:mod:`mergeirl.solve`; the thesis's value iteration agrees within its
+eps); log w = sum_m sum_{s,a} N_m[s,a] log softmax(c_m Q_m)(a|s) / n_traj_m (the division is
+Fig 4.5's, optional).  With the ``data`` proposal (:mod:`.proposals`, the thesis's Ch. 5
+"implicit sampling") the replaced parts add ``log p - log q`` to log w.
+
+Outputs (Fig 4.4): the weighted means of rho_m and c_m, the thesis's policy
+``softmax(mean c_m Q(mean rho_m))``, and the posterior mean policy E[pi_m]; diagnostics:
+Kish's effective sample size ``(sum w)^2 / sum w^2``, the largest normalised weight, the
+log marginal likelihood estimate ``log mean w`` and the heaviest samples.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import signal
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import closing, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from mergeirl.errors import InputError
+from mergeirl.inference import checkpoint as ckpt
+from mergeirl.inference.backends import available_cores, backend_name, map_blocks
+from mergeirl.inference.proposals import PROPOSALS, Proposal, make_proposal
+from mergeirl.mdp import MDP
+from mergeirl.model import TINY, Prior, log_c_free_policy
+from mergeirl.solve import SparseT, policy_iteration_kernel, q_exact_batch, softmax_policy
+
+KERNEL_VERSION = 1  # bump when the kernel's numbers change (invalidates checkpoints)
+DEFAULT_BLOCK = 1024
+DEFAULT_TOP = 5
+ESS_WARN = 10.0  # warn when the effective sample size is below this
+CHECKPOINT_NAME = "lw_checkpoint.npz"
+CHECKPOINT_EVERY = 10.0  # seconds between periodic checkpoints
+C2_CAP = 1e300  # c^2 is capped in the second moment so that it stays finite
+
+
+class LowESSWarning(UserWarning):
+    """The effective sample size is so small that the posterior means rest on a few samples."""
+
+
+# --------------------------------------------------------------------------------------------
+# compiled kernel
+
+
+@nb.njit(cache=True, nogil=True)
+def _gamma_ge1(rng, a):  # type: ignore[no-untyped-def]
+    """Gamma(a, 1) for a >= 1: Marsaglia & Tsang (2000), squeeze then log test."""
+    d = a - 1.0 / 3.0
+    cc = 1.0 / math.sqrt(9.0 * d)
+    while True:
+        x = rng.standard_normal()
+        v = 1.0 + cc * x
+        if v <= 0.0:
+            continue
+        v = v * v * v
+        u = rng.random()
+        x2 = x * x
+        if u < 1.0 - 0.0331 * x2 * x2:
+            return d * v
+        if math.log(u) < 0.5 * x2 + d * (1.0 - v + math.log(v)):
+            return d * v
+
+
+@nb.njit(cache=True, nogil=True)
+def _dirichlet_row(rng, alpha, extra, rho, logrho, need_log):  # type: ignore[no-untyped-def]
+    """rho ~ Dir(alpha + extra) in log space: G(a) = G(a + 1) exp(-E / a) for a < 1.
+
+    ``rho`` is normalised without a log: rho_j = G_j exp(-(t_j - min t)) / sum, so nothing
+    underflows to NaN; ``logrho`` (exact) is filled when ``need_log``.
+    """
+    A = rho.shape[0]
+    tmin = np.inf
+    for j in range(A):
+        a = alpha + extra[j]
+        if a >= 1.0:
+            g = _gamma_ge1(rng, a)
+            t = 0.0
+        else:
+            g = _gamma_ge1(rng, a + 1.0)
+            t = rng.standard_exponential() / a
+        rho[j] = g
+        logrho[j] = t
+        if t < tmin:
+            tmin = t
+    tot = 0.0
+    for j in range(A):
+        x = rho[j] * math.exp(tmin - logrho[j])
+        if need_log:
+            logrho[j] = math.log(rho[j]) - (logrho[j] - tmin)
+        rho[j] = x
+        tot += x
+    for j in range(A):
+        rho[j] /= tot
+    if need_log:
+        lt = math.log(tot)
+        for j in range(A):
+            logrho[j] -= lt
+
+
+@nb.njit(cache=True, nogil=True)
+def _logaddexp(x, y):  # type: ignore[no-untyped-def]
+    if x == -np.inf:
+        return y
+    if y == -np.inf:
+        return x
+    m = max(x, y)
+    return m + math.log(math.exp(x - m) + math.exp(y - m))
+
+
+@nb.njit(cache=True, nogil=True)
+def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, obs_s, obs_a,
+              obs_w, use_data, extra, has_extra, c_shape, c_scale, mix, c_free, top_k):  # type: ignore[no-untyped-def]
+    """Draw ``n`` samples (global indices start..start+n-1) and return their statistics."""
+    M, S, A = extra.shape
+    mx = -np.inf
+    s1 = 0.0
+    s2 = 0.0
+    n_bad = 0
+    w_rho = np.zeros((M, S, A))
+    w_rho2 = np.zeros((M, S, A))
+    w_pi = np.zeros((M, S, A))
+    w_c = np.zeros(M)
+    w_c2 = np.zeros(M)
+    w_beta = 0.0
+    w_alpha = np.zeros(S)
+    top_lw = np.full(top_k, -np.inf)
+    top_idx = np.full(top_k, -1, dtype=np.int64)
+    top_c = np.zeros((top_k, M))
+    top_beta = np.zeros(top_k)
+    top_alpha = np.zeros((top_k, S))
+    top_rho = np.zeros((top_k, M, S, A))
+
+    alpha = np.empty(S)
+    c = np.empty(M)
+    rho = np.empty((M, S, A))
+    pi = np.empty((M, S, A))
+    logrho = np.empty(A)
+    zero_row = np.zeros(A)
+    Q = np.empty((S, A))
+    V = np.empty(S)
+    cont = np.empty((S, A))
+    lu = np.empty(lu_nnz)
+    rhs = np.empty(S)
+    pol = np.empty(S, dtype=np.int64)
+    lnorm = np.empty(S)
+    lp_row = np.empty(S)
+    log_mix = math.log(mix) if mix > 0.0 else -np.inf
+    log_1mix = math.log1p(-mix) if mix < 1.0 else -np.inf
+
+    for i in range(n):
+        beta = max(rng.standard_exponential() / eta_beta, TINY)
+        for s in range(S):
+            alpha[s] = max(rng.standard_exponential() / eta_alpha, TINY)
+        lw = 0.0
+        if use_data:
+            for s in range(S):  # normaliser of the prior's Dir(alpha[s] 1)
+                lp_row[s] = math.lgamma(A * alpha[s]) - A * math.lgamma(alpha[s])
+        for m in range(M):
+            if use_data and c_shape[m] > 0.0:
+                k = c_shape[m]
+                th = c_scale[m]
+                if rng.random() < mix:
+                    cm = rng.standard_exponential() / beta
+                else:
+                    cm = _gamma_ge1(rng, k) * th
+                cm = max(cm, TINY)
+                lp = math.log(beta) - beta * cm
+                ld = -math.lgamma(k) - k * math.log(th) + (k - 1.0) * math.log(cm) - cm / th
+                lw += lp - _logaddexp(log_mix + lp, log_1mix + ld)
+            else:
+                cm = rng.standard_exponential() / beta
+            c[m] = cm
+            for s in range(S):
+                if use_data and has_extra[m, s]:
+                    from_prior = rng.random() < mix
+                    _dirichlet_row(rng, alpha[s], zero_row if from_prior else extra[m, s],
+                                   rho[m, s], logrho, True)
+                    sl = 0.0
+                    tot = 0.0
+                    ld = 0.0
+                    for j in range(A):
+                        aj = alpha[s] + extra[m, s, j]
+                        sl += logrho[j]
+                        tot += aj
+                        ld += (aj - 1.0) * logrho[j] - math.lgamma(aj)
+                    ld += math.lgamma(tot)
+                    lp = lp_row[s] + (alpha[s] - 1.0) * sl
+                    lw += lp - _logaddexp(log_mix + lp, log_1mix + ld)
+                else:
+                    _dirichlet_row(rng, alpha[s], zero_row, rho[m, s], logrho, False)
+            policy_iteration_kernel(tk, rho[m], gamma, Q, V, cont, lu, rhs, pol)
+            if c_free:  # Eq 5.2: pi(a|s) proportional to sum_s' T V*
+                for s in range(S):
+                    tot = 0.0
+                    for a in range(A):
+                        tot += cont[s, a]
+                    for a in range(A):
+                        pi[m, s, a] = cont[s, a] / tot
+                    lnorm[s] = math.log(tot)
+                ll = 0.0
+                for e in range(obs_ptr[m], obs_ptr[m + 1]):
+                    ll += obs_w[e] * (math.log(cont[obs_s[e], obs_a[e]]) - lnorm[obs_s[e]])
+            else:  # Eq 4.2: softmax(c Q), shifted by the row maximum
+                for s in range(S):
+                    zmax = -np.inf
+                    for a in range(A):
+                        z = cm * Q[s, a]
+                        if z > zmax:
+                            zmax = z
+                    tot = 0.0
+                    for a in range(A):
+                        ez = math.exp(cm * Q[s, a] - zmax)
+                        pi[m, s, a] = ez
+                        tot += ez
+                    for a in range(A):
+                        pi[m, s, a] /= tot
+                    lnorm[s] = zmax + math.log(tot)
+                ll = 0.0
+                for e in range(obs_ptr[m], obs_ptr[m + 1]):
+                    ll += obs_w[e] * (cm * Q[obs_s[e], obs_a[e]] - lnorm[obs_s[e]])
+            lw += ll
+
+        if not math.isfinite(lw):
+            n_bad += 1
+            continue
+        if lw > mx:  # new running maximum: rescale what has been summed
+            if s1 > 0.0:
+                f = math.exp(mx - lw)
+                s1 *= f
+                s2 *= f * f
+                w_beta *= f
+                w_rho *= f
+                w_rho2 *= f
+                w_pi *= f
+                w_c *= f
+                w_c2 *= f
+                w_alpha *= f
+            mx = lw
+        e = math.exp(lw - mx)
+        s1 += e
+        s2 += e * e
+        w_beta += e * beta
+        for s in range(S):
+            w_alpha[s] += e * alpha[s]
+        for m in range(M):
+            w_c[m] += e * c[m]
+            w_c2[m] += e * min(c[m] * c[m], C2_CAP)
+            for s in range(S):
+                for a in range(A):
+                    r = rho[m, s, a]
+                    w_rho[m, s, a] += e * r
+                    w_rho2[m, s, a] += e * r * r
+                    w_pi[m, s, a] += e * pi[m, s, a]
+        if top_k > 0:
+            p = 0
+            for t in range(1, top_k):
+                if top_lw[t] < top_lw[p]:
+                    p = t
+            if lw > top_lw[p]:
+                top_lw[p] = lw
+                top_idx[p] = start + i
+                top_beta[p] = beta
+                top_c[p] = c
+                top_alpha[p] = alpha
+                top_rho[p] = rho
+    return (mx, s1, s2, n_bad, w_rho, w_rho2, w_pi, w_c, w_c2, w_beta, w_alpha, top_lw, top_idx,
+            top_c, top_beta, top_alpha, top_rho)
+
+
+# --------------------------------------------------------------------------------------------
+# sufficient statistics and their fold
+
+
+@dataclass
+class Stats:
+    """Sufficient statistics of a set of samples, sums relative to ``exp(max_lw)``."""
+
+    n: int
+    n_bad: int
+    max_lw: float
+    s1: float
+    s2: float
+    w_rho: np.ndarray
+    w_rho2: np.ndarray
+    w_pi: np.ndarray
+    w_c: np.ndarray
+    w_c2: np.ndarray
+    w_beta: float
+    w_alpha: np.ndarray
+    top_lw: np.ndarray
+    top_idx: np.ndarray
+    top_c: np.ndarray
+    top_beta: np.ndarray
+    top_alpha: np.ndarray
+    top_rho: np.ndarray
+
+    SCALARS = ("n", "n_bad", "max_lw", "s1", "s2", "w_beta")
+
+    @classmethod
+    def empty(cls, M: int, S: int, A: int, top_k: int) -> Stats:
+        z = np.zeros
+        return cls(0, 0, -np.inf, 0.0, 0.0, z((M, S, A)), z((M, S, A)), z((M, S, A)), z(M),
+                   z(M), 0.0, z(S), np.full(top_k, -np.inf), np.full(top_k, -1, np.int64),
+                   z((top_k, M)), z(top_k), z((top_k, S)), z((top_k, M, S, A)))
+
+    def to_state(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.__dict__.items()}
+
+    @classmethod
+    def from_state(cls, state: dict[str, np.ndarray]) -> Stats:
+        kw: dict[str, Any] = {}
+        for k in cls.__dataclass_fields__:
+            v = np.array(state[k])
+            if k in ("n", "n_bad"):
+                kw[k] = int(v)
+            elif k in cls.SCALARS:
+                kw[k] = float(v)
+            else:
+                kw[k] = v
+        return cls(**kw)
+
+
+def _sort_top(lw: np.ndarray, idx: np.ndarray, k: int) -> np.ndarray:
+    """Positions of the k heaviest, by weight then by sample index (empty slots last)."""
+    key_idx = np.where(idx < 0, np.iinfo(np.int64).max, idx)
+    order = np.lexsort((key_idx, -lw))
+    return order[:k]
+
+
+def fold(a: Stats, b: Stats) -> Stats:
+    """The statistics of the union of two disjoint sets of samples (a first, then b)."""
+    m = max(a.max_lw, b.max_lw)
+    fa = math.exp(a.max_lw - m) if a.s1 > 0 else 0.0
+    fb = math.exp(b.max_lw - m) if b.s1 > 0 else 0.0
+    k = a.top_lw.size
+    lw = np.concatenate([a.top_lw, b.top_lw])
+    idx = np.concatenate([a.top_idx, b.top_idx])
+    sel = _sort_top(lw, idx, k)
+
+    def top(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, y])[sel]
+
+    return Stats(
+        n=a.n + b.n, n_bad=a.n_bad + b.n_bad, max_lw=m if (a.s1 > 0 or b.s1 > 0) else -np.inf,
+        s1=fa * a.s1 + fb * b.s1, s2=fa * fa * a.s2 + fb * fb * b.s2,
+        w_rho=fa * a.w_rho + fb * b.w_rho, w_rho2=fa * a.w_rho2 + fb * b.w_rho2,
+        w_pi=fa * a.w_pi + fb * b.w_pi, w_c=fa * a.w_c + fb * b.w_c,
+        w_c2=fa * a.w_c2 + fb * b.w_c2, w_beta=fa * a.w_beta + fb * b.w_beta,
+        w_alpha=fa * a.w_alpha + fb * b.w_alpha, top_lw=lw[sel], top_idx=idx[sel],
+        top_c=top(a.top_c, b.top_c), top_beta=top(a.top_beta, b.top_beta),
+        top_alpha=top(a.top_alpha, b.top_alpha), top_rho=top(a.top_rho, b.top_rho))
+
+
+# --------------------------------------------------------------------------------------------
+# one block, as a picklable job
+
+
+@dataclass(frozen=True)
+class Job:
+    """Everything a block needs (picklable: plain values and numpy arrays)."""
+
+    seed: int
+    samples: int
+    block_size: int
+    top_k: int
+    prior: Prior
+    tk: tuple[np.ndarray, ...]
+    lu_nnz: int
+    obs_ptr: np.ndarray
+    obs_s: np.ndarray
+    obs_a: np.ndarray
+    obs_w: np.ndarray
+    proposal: Proposal
+    c_free: bool
+
+    @property
+    def n_blocks(self) -> int:
+        return -(-self.samples // self.block_size)
+
+    def block_range(self, b: int) -> tuple[int, int]:
+        lo = b * self.block_size
+        return lo, min(lo + self.block_size, self.samples)
+
+
+def block_rng(seed: int, b: int) -> np.random.Generator:
+    """Block b's generator: PCG64 of ``SeedSequence(seed, spawn_key=(b,))`` (= spawn()[b])."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(b,))))
+
+
+def run_block(job: Job, b: int) -> Stats:
+    """The statistics of block b (depends only on the job and b)."""
+    lo, hi = job.block_range(b)
+    p = job.proposal
+    out = _lw_block(block_rng(job.seed, b), hi - lo, lo, job.prior.eta_alpha, job.prior.eta_beta,
+                    job.prior.gamma, job.tk, job.lu_nnz, job.obs_ptr, job.obs_s, job.obs_a,
+                    job.obs_w, not p.is_prior, p.extra, p.has_extra, p.c_shape, p.c_scale,
+                    p.mix, job.c_free, job.top_k)
+    (mx, s1, s2, n_bad, w_rho, w_rho2, w_pi, w_c, w_c2, w_beta, w_alpha, top_lw, top_idx, top_c,
+     top_beta, top_alpha, top_rho) = out
+    sel = _sort_top(top_lw, top_idx, job.top_k)
+    return Stats(n=hi - lo, n_bad=int(n_bad), max_lw=float(mx), s1=float(s1), s2=float(s2),
+                 w_rho=w_rho, w_rho2=w_rho2, w_pi=w_pi, w_c=w_c, w_c2=w_c2, w_beta=float(w_beta),
+                 w_alpha=w_alpha, top_lw=top_lw[sel], top_idx=top_idx[sel], top_c=top_c[sel],
+                 top_beta=top_beta[sel], top_alpha=top_alpha[sel], top_rho=top_rho[sel])
+
+
+def run_batch(i: int, *, job: Job, first: int, per: int) -> list[Stats]:
+    """Blocks ``first + i per, ...`` (at most ``per``, not past the last block), in order."""
+    lo = first + i * per
+    return [run_block(job, b) for b in range(lo, min(lo + per, job.n_blocks))]
+
+
+# --------------------------------------------------------------------------------------------
+# result
+
+
+@dataclass(frozen=True)
+class LWResult:
+    """Posterior summaries (tasks x states x actions unless noted) and diagnostics."""
+
+    reward_mean: np.ndarray
+    reward_sd: np.ndarray
+    c_mean: np.ndarray  # (M,)
+    c_sd: np.ndarray  # (M,)
+    beta_mean: float
+    alpha_mean: np.ndarray  # (S,)
+    policy: np.ndarray  # softmax(mean c Q(mean reward)) (Fig 4.4), or Eq 5.2 when c_free
+    policy_mean: np.ndarray  # E[pi]
+    q_of_mean: np.ndarray  # Q(mean reward)
+    ess: float
+    max_weight: float
+    log_evidence: float
+    top: dict[str, np.ndarray]  # heaviest samples: log_weight, index, c, beta, alpha, reward
+    samples: int
+    seed: int
+    proposal: dict[str, Any]
+    divide: bool
+    c_free: bool
+    block_size: int
+    prior: Prior
+    n_nonfinite: int
+    seconds: float
+    samples_per_second: float
+    resumed_from_block: int
+    backend: str
+    warning: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "method": "lw",
+            "samples": int(self.samples),
+            "seed": int(self.seed),
+            "ess": float(self.ess),
+            "max_weight": float(self.max_weight),
+            "log_evidence": float(self.log_evidence),
+            "seconds": float(self.seconds),
+            "samples_per_second": float(self.samples_per_second),
+            "proposal": self.proposal["kind"],
+            "proposal_options": self.proposal,
+            "divide": bool(self.divide),
+            "c_free": bool(self.c_free),
+            "block_size": int(self.block_size),
+            "prior": self.prior.to_dict(),
+            "c_mean": self.c_mean.tolist(),
+            "beta_mean": float(self.beta_mean),
+            "n_nonfinite": int(self.n_nonfinite),
+            "resumed_from_block": int(self.resumed_from_block),
+            "backend": self.backend,
+            "top_log_weights": self.top["log_weight"].tolist(),
+            "top_indices": self.top["index"].tolist(),
+            "options": {"samples": int(self.samples), "seed": int(self.seed),
+                        "proposal": self.proposal["kind"], "divide": bool(self.divide),
+                        "c_free": bool(self.c_free), "block_size": int(self.block_size)},
+            **self.extra,
+        }
+        if self.warning:
+            out["warning"] = self.warning
+        return out
+
+
+def _finish(st: Stats, T: SparseT, prior: Prior, c_free: bool) -> dict[str, Any]:
+    if st.s1 <= 0.0:
+        raise RuntimeError("likelihood weighting: no sample has a finite weight")
+    s1 = st.s1
+    reward_mean = st.w_rho / s1
+    c_mean = st.w_c / s1
+    Q = q_exact_batch(T, reward_mean, prior.gamma)
+    if c_free:
+        policy = np.exp(log_c_free_policy(Q, reward_mean, prior.gamma))
+    else:
+        policy = softmax_policy(Q, c_mean)
+    return {
+        "reward_mean": reward_mean,
+        "reward_sd": np.sqrt(np.maximum(st.w_rho2 / s1 - reward_mean ** 2, 0.0)),
+        "c_mean": c_mean,
+        "c_sd": np.sqrt(np.maximum(st.w_c2 / s1 - c_mean ** 2, 0.0)),
+        "beta_mean": st.w_beta / s1,
+        "alpha_mean": st.w_alpha / s1,
+        "policy": policy,
+        "policy_mean": st.w_pi / s1,
+        "q_of_mean": Q,
+        "ess": s1 * s1 / st.s2,
+        "max_weight": 1.0 / s1,
+        "log_evidence": st.max_lw + math.log(s1) - math.log(st.n),
+        "top": {"log_weight": st.top_lw, "index": st.top_idx, "c": st.top_c, "beta": st.top_beta,
+                "alpha": st.top_alpha, "reward": st.top_rho},
+    }
+
+
+def ess_warning(ess: float, samples: int, max_weight: float) -> str | None:
+    """The warning text when the effective sample size is below :data:`ESS_WARN`."""
+    if ess >= ESS_WARN:
+        return None
+    return (f"likelihood weighting: effective sample size {ess:.2f} of {samples} samples "
+            f"(largest normalised weight {max_weight:.3f}): the posterior means rest on a "
+            "handful of samples; try --proposal data or more samples")
+
+
+# --------------------------------------------------------------------------------------------
+# fit
+
+
+def observations(N: np.ndarray, n_traj: np.ndarray, divide: bool
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per task, the observed (s, a) and their likelihood weights N (/ n_traj when divided)."""
+    M = N.shape[0]
+    ptr = [0]
+    ss, aa, ww = [], [], []
+    for m in range(M):
+        s, a = np.nonzero(N[m])
+        w = N[m, s, a].astype(np.float64)
+        if divide and n_traj[m] > 0:
+            w = w / float(n_traj[m])
+        ss.append(s)
+        aa.append(a)
+        ww.append(w)
+        ptr.append(ptr[-1] + s.size)
+    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
+    return (np.asarray(ptr, np.int64), cat(ss, np.int64), cat(aa, np.int64),
+            cat(ww, np.float64))
+
+
+def _check_inputs(N: Any, n_traj: Any, S: int, A: int) -> tuple[np.ndarray, np.ndarray]:
+    N = np.asarray(N, dtype=np.float64)
+    if N.ndim != 3 or N.shape[1:] != (S, A):
+        raise InputError(f"counts must have shape (tasks, {S}, {A}), got {N.shape}")
+    if not np.all(np.isfinite(N)) or np.any(N < 0):
+        raise InputError("counts must be finite and non-negative")
+    n_traj = np.asarray(n_traj, dtype=np.int64).reshape(-1)
+    if n_traj.shape != (N.shape[0],) or np.any(n_traj < 0):
+        raise InputError(f"n_traj must be {N.shape[0]} non-negative integers, got {n_traj}")
+    if np.any((n_traj == 0) & (N.sum(axis=(1, 2)) > 0)):
+        raise InputError("a task with counts has n_traj = 0")
+    return N, n_traj
+
+
+def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, samples: int,
+        seed: int = 0, proposal: str = "prior", divide: bool = True, prior: Prior | None = None,
+        block_size: int = DEFAULT_BLOCK, batch_blocks: int | None = None,
+        workers: int | None = None, scheduler: str | None = None, threads: int | None = None,
+        checkpoint: Path | str | None = None, checkpoint_every: float = CHECKPOINT_EVERY,
+        restart: bool = False, progress: bool | str = True, c_free: bool = False,
+        top_k: int = DEFAULT_TOP, proposal_options: dict[str, float] | None = None,
+        callback: Callable[[int, int], None] | None = None) -> LWResult:
+    """Likelihood weighting over ``samples`` draws (Figs 4.4-4.6), streamed (module doc).
+
+    ``N`` (M, S, A) per-task state-action counts, ``n_traj`` (M,) trajectories per task;
+    ``mdp`` an :class:`MDP` (or T itself, dense or :class:`SparseT`).  ``prior`` defaults to
+    ``Prior(gamma=mdp.gamma)``.  ``proposal``: ``"prior"`` (the thesis) or ``"data"``
+    (:mod:`.proposals`, options in ``proposal_options``).  ``divide``: divide each task's
+    log-likelihood by n_traj (Fig 4.5).  ``c_free``: the policy of Eq 5.2 (c is still drawn
+    and reported but does not enter the likelihood).
+
+    Where it runs: ``threads`` in-process threads (default: all cores), or ``workers`` local
+    Dask processes, or the Dask cluster at ``scheduler``; ``batch_blocks`` blocks per
+    submitted task.  None of these changes the numbers.  ``checkpoint``: a file where the
+    folded state is saved every ``checkpoint_every`` seconds and on interruption; a later
+    call with the same configuration resumes from it (``restart`` discards it), and it is
+    removed when the run completes.  ``callback(blocks_done, n_blocks)`` is called after each
+    folded block.
+    """
+    t0 = time.perf_counter()
+    if isinstance(mdp, MDP):
+        T, gamma = SparseT.from_dense(mdp.T), mdp.gamma
+    else:
+        T, gamma = (mdp if isinstance(mdp, SparseT) else SparseT.from_dense(mdp)), None
+    prior = prior if prior is not None else Prior(gamma=gamma if gamma is not None else 0.99)
+    S, A = T.n_states, T.n_actions
+    N, n_traj = _check_inputs(N, n_traj, S, A)
+    M = N.shape[0]
+    if int(samples) < 1:
+        raise InputError(f"--samples must be at least 1, got {samples}")
+    if int(block_size) < 1:
+        raise InputError(f"block size must be at least 1, got {block_size}")
+    if proposal not in PROPOSALS:
+        raise InputError(f"--proposal must be one of {', '.join(PROPOSALS)}, got {proposal!r}")
+    if int(top_k) < 1:
+        raise InputError(f"top_k must be at least 1, got {top_k}")
+    samples, block_size, seed, top_k = int(samples), int(block_size), int(seed), int(top_k)
+    prop = make_proposal(proposal, N, n_traj, T, prior, divide=divide, **(proposal_options or {}))
+    obs = observations(N, n_traj, divide)
+    job = Job(seed=seed, samples=samples, block_size=block_size, top_k=top_k, prior=prior,
+              tk=T.kernel_args(), lu_nnz=T.lu_nnz, obs_ptr=obs[0], obs_s=obs[1], obs_a=obs[2],
+              obs_w=obs[3], proposal=prop, c_free=bool(c_free))
+    config = {"kernel": KERNEL_VERSION, "samples": samples, "seed": seed,
+              "block_size": block_size, "top_k": top_k, "prior": prior.to_dict(),
+              "divide": bool(divide), "c_free": bool(c_free), "proposal": prop.kind,
+              "proposal_arrays": [prop.extra, prop.has_extra, prop.c_shape, prop.c_scale],
+              "mix": prop.mix, "N": N, "n_traj": n_traj, "T": [T.indptr, T.indices, T.data]}
+    chash = ckpt.config_hash(config)
+
+    state = Stats.empty(M, S, A, top_k)
+    start_block = 0
+    if checkpoint is not None:
+        loaded = ckpt.load(checkpoint, chash, restart=restart)
+        if loaded is not None:
+            start_block, st = loaded
+            state = Stats.from_state(st)
+    n_blocks = job.n_blocks
+    in_process = not scheduler and (workers is None or workers <= 1)
+    threads = (threads or available_cores()) if in_process else 1
+    per = int(batch_blocks) if batch_blocks else (1 if in_process else 4)
+    if per < 1:
+        raise InputError(f"batch_blocks must be at least 1, got {batch_blocks}")
+    n_items = -(-(n_blocks - start_block) // per)
+    sizes = [sum(job.block_range(b)[1] - job.block_range(b)[0]
+                 for b in range(start_block + i * per, min(start_block + (i + 1) * per, n_blocks)))
+             for i in range(n_items)]
+    fn = functools.partial(run_batch, job=job, first=start_block, per=per)
+
+    done = start_block
+    last_save = time.monotonic()
+    try:
+        results = map_blocks(fn, n_items, workers=workers, scheduler=scheduler, threads=threads,
+                             progress=progress, desc="lw", unit="sample", sizes=sizes)
+        with closing(results):
+            for _, block_stats in results:
+                for st in block_stats:
+                    state = fold(state, st)
+                    done += 1
+                    if callback is not None:
+                        callback(done, n_blocks)
+                    if checkpoint is not None and time.monotonic() - last_save >= checkpoint_every:
+                        ckpt.save(checkpoint, chash, done, state.to_state())
+                        last_save = time.monotonic()
+    except BaseException:
+        if checkpoint is not None and done > start_block:
+            ckpt.save(checkpoint, chash, done, state.to_state())
+        raise
+    seconds = time.perf_counter() - t0
+    out = _finish(state, T, prior, bool(c_free))
+    if checkpoint is not None:
+        ckpt.remove(checkpoint)
+    n_new = state.n - sum(job.block_range(b)[1] - job.block_range(b)[0]
+                          for b in range(start_block))
+    warning = ess_warning(out["ess"], samples, out["max_weight"])
+    if warning:
+        warnings.warn(warning, LowESSWarning, stacklevel=2)
+    return LWResult(**out, samples=samples, seed=seed, proposal=prop.to_dict(),
+                    divide=bool(divide), c_free=bool(c_free), block_size=block_size, prior=prior,
+                    n_nonfinite=state.n_bad, seconds=seconds,
+                    samples_per_second=n_new / max(seconds, 1e-9),
+                    resumed_from_block=start_block,
+                    backend=backend_name(workers, scheduler, threads), warning=warning)
+
+
+# --------------------------------------------------------------------------------------------
+# run folder
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM (``kill``) into KeyboardInterrupt so the checkpoint is written (main thread)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def lw_run(run: Path | str, *, samples: int = 500_000, seed: int = 0, proposal: str = "prior",
+           divide: bool = True, workers: int | None = None, scheduler: str | None = None,
+           progress: bool = True, restart: bool = False, c_free: bool = False,
+           block_size: int = DEFAULT_BLOCK, threads: int | None = None,
+           **options: Any) -> dict[str, Any]:
+    """:func:`fit` on a run folder: writes ``posterior.npz`` and ``summary.json``, returns the summary.
+
+    Reads the trajectories, the MDP and the section bounds (the whole road as one task when
+    there is no sections.json); the checkpoint is ``RUN/lw_checkpoint.npz``.
+    """
+    from mergeirl.io import save_npz, write_json
+    from mergeirl.runfolder import (
+        POSTERIOR_NPZ,
+        SUMMARY_JSON,
+        load_bounds,
+        load_mdp,
+        load_trajectories,
+        require_run,
+    )
+    from mergeirl.tasks import task_counts
+
+    run = require_run(run)
+    traj = load_trajectories(run)
+    mdp = load_mdp(run)
+    bounds = load_bounds(run)
+    N, n_traj = task_counts(traj, bounds, mdp.n_states, mdp.n_actions)
+    res = fit(N, n_traj, mdp, samples=samples, seed=seed, proposal=proposal, divide=divide,
+              workers=workers, scheduler=scheduler, progress=progress, restart=restart,
+              c_free=c_free, block_size=block_size, threads=threads,
+              checkpoint=run / CHECKPOINT_NAME, **options)
+    if res.warning:
+        sys.stderr.write(f"warning: {res.warning}\n")
+    summary = res.summary()
+    summary.update({"bounds": bounds.tolist(), "n_traj": n_traj.tolist(),
+                    "frames_per_task": N.sum(axis=(1, 2)).astype(int).tolist()})
+    save_npz(run / POSTERIOR_NPZ, method=np.array("lw"), reward_mean=res.reward_mean,
+             reward_sd=res.reward_sd, policy=res.policy, policy_mean=res.policy_mean,
+             c_mean=res.c_mean, c_sd=res.c_sd, alpha_mean=res.alpha_mean,
+             beta_mean=np.array(res.beta_mean), q_of_mean=res.q_of_mean, bounds=bounds,
+             counts=N, n_traj=n_traj, log_weights_top=res.top["log_weight"],
+             top_index=res.top["index"], top_c=res.top["c"], top_beta=res.top["beta"],
+             top_reward=res.top["reward"], ess=np.array(res.ess),
+             max_weight=np.array(res.max_weight), log_evidence=np.array(res.log_evidence),
+             seed=np.array(res.seed), samples=np.array(res.samples))
+    write_json(run / SUMMARY_JSON, summary)
+    summary["posterior"] = str(run / POSTERIOR_NPZ)
+    return summary

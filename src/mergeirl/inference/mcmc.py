@@ -1,0 +1,401 @@
+"""A posterior that converges: NUTS in the coordinates the data identify.
+
+The thesis's model (Ch. 4; DESIGN.md "Model") puts a Dirichlet prior on each task's
+reward rows ``rho_m[s, :]`` and draws ``c_m``; the policy is ``softmax(c_m Q_m)``.  Many
+rewards give the same policy, so sampling rewards directly mixes badly (the thesis's
+degeneracy).  Here each task is sampled in *policy-logit* coordinates instead, and mapped
+back to its reward through the exact inverse Bellman map:
+
+* ``ell[s, :]`` -- centred policy logits (``pi_m = softmax(ell)``), whitened per state
+  by the multinomial Fisher information of the observed counts, so the likelihood makes
+  them close to standard normal;
+* ``u`` -- ``c = c_min(ell) + exp(u)``, where ``c_min`` is the smallest ``c`` for which
+  the reward below is non-negative (the support of the Dirichlet prior);
+* hyper-parameters ``log alpha[s]`` and ``log beta``.
+
+Inverse Bellman map.  Write ``theta = c Q`` and ``theta = ell + k 1^T``, where the per-state
+shift ``k`` is fixed by the prior's constraint ``sum_a rho[s, a] = 1``.  With
+``Pbar = mean_a T[:, a, :]`` and ``L[s] = max_a ell[s, a]`` this gives
+
+    k0 = gamma (I - gamma Pbar)^{-1} Pbar L,
+    D  = ell + k0 - gamma T (L + k0)            (row sums 0),
+    rho = 1/A + D / c,                           c >= c_min = -A min(D),
+
+and ``Q = theta / c`` is the optimal Q of ``(T, rho, gamma)`` with greedy action
+``argmax ell`` (Bellman: ``rho = Q - gamma T max Q``).  The change of variables from
+``(rho, c)`` to ``(ell, c)`` has log-Jacobian
+
+    log|det d rho / d ell| = -S (A-1) log c + log|det(I - gamma P_greedy)| + const,
+
+(Sylvester's identity on ``I - gamma T E``, with the row-sum block ``A (I - gamma Pbar)``
+factored out by a Schur complement), so the target below is exactly the thesis's
+posterior, only expressed in other coordinates.
+
+The likelihood is the full one by default (``divide=False``); ``divide=True`` divides
+each task's log-likelihood by its number of trajectories, as the thesis does.
+
+Chains run independently (one task each) through :mod:`mergeirl.inference.backends`, so
+the same seed gives the same draws in-process, on a local Dask cluster or on a remote one.
+
+References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
+``diagnostics`` (split R-hat, effective sample size; Gelman et al., *BDA3*, 11.4-11.5).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mergeirl.errors import InputError
+from mergeirl.mdp import MDP
+
+# Policy entries are monitored (R-hat, ESS) at states visited at least this often (issue 5).
+MONITOR_MIN_VISITS = 100
+
+
+@dataclass(frozen=True)
+class MCMCConfig:
+    """Sampler settings; the defaults are what the benchmark and the demo use."""
+
+    chains: int = 4
+    warmup: int = 400
+    draws: int = 400
+    max_tree_depth: int = 8
+    target_accept: float = 0.8
+    divide: bool = False
+    eta_alpha: float = 10.0
+    eta_beta: float = 5.0
+    exact_jacobian: bool = True
+    fisher_pseudo: float = 1.0
+    fisher_ridge: float = 0.1
+
+
+@dataclass(frozen=True)
+class MCMCResult:
+    """Posterior summaries (tasks x states x actions unless noted) and diagnostics."""
+
+    policy: np.ndarray
+    policy_mean: np.ndarray
+    reward_mean: np.ndarray
+    c_mean: np.ndarray
+    policy_chains: np.ndarray  # (chains, M, S, A) per-chain posterior mean policies
+    c_trace: np.ndarray  # (chains, draws, M)
+    beta_trace: np.ndarray  # (chains, draws)
+    alpha_mean: np.ndarray  # (S,)
+    policy_trace: np.ndarray  # (chains, draws, K) monitored policy entries
+    monitored: np.ndarray  # (K, 3) task, state, action of each monitored entry
+    accept_prob: np.ndarray  # (chains,)
+    step_size: np.ndarray  # (chains,)
+    num_steps_mean: np.ndarray  # (chains,)
+    divergences: np.ndarray  # (chains,)
+    diagnostics: dict[str, Any]
+    config: MCMCConfig
+    seed: int
+    seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        n = self.c_trace.shape[0] * self.c_trace.shape[1]
+        return {
+            "method": "mcmc",
+            "sampler": "nuts-policy-logits",
+            "samples": int(n),
+            "chains": int(self.config.chains),
+            "warmup": int(self.config.warmup),
+            "draws": int(self.config.draws),
+            "seed": int(self.seed),
+            "divide": bool(self.config.divide),
+            "ess": float(self.diagnostics["policy_ess_min"]),
+            "max_weight": None,
+            "log_evidence": None,
+            "seconds": float(self.seconds),
+            "samples_per_second": float(n / max(self.seconds, 1e-9)),
+            "c_mean": self.c_mean.tolist(),
+            "accept_prob": self.accept_prob.tolist(),
+            "step_size": self.step_size.tolist(),
+            "num_steps_mean": self.num_steps_mean.tolist(),
+            "divergences": self.divergences.astype(int).tolist(),
+            "diagnostics": self.diagnostics,
+            **self.extra,
+        }
+
+
+# ----------------------------------------------------------------------------------------
+# Set-up in numpy: whitening, the constant parts of the inverse Bellman map.
+
+
+def centred_basis(n_actions: int) -> np.ndarray:
+    """Orthonormal basis H (A, A-1) of the logits with zero sum (the softmax gauge)."""
+    A = n_actions
+    centre = np.eye(A) - 1.0 / A
+    u, _, _ = np.linalg.svd(centre)
+    return u[:, : A - 1]
+
+
+def whitening(N: np.ndarray, weight: np.ndarray, cfg: MCMCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Centre ``mu`` (M, S, A) and per-state factors ``B`` (M, S, A, A-1): ``ell = mu + B z``.
+
+    ``B B^T`` is the inverse of the (weighted, lightly regularised) multinomial Fisher
+    information at the smoothed empirical frequencies, so that the likelihood makes ``z``
+    close to standard normal at every visited state.
+    """
+    M, S, A = N.shape
+    H = centred_basis(A)
+    n_s = N.sum(axis=2, keepdims=True)
+    p = (N + 0.5) / (n_s + 0.5 * A)
+    logp = np.log(p)
+    mu = logp - logp.mean(axis=2, keepdims=True)
+    cov = np.einsum("msa,ab->msab", p, np.eye(A)) - np.einsum("msa,msb->msab", p, p)
+    scale = weight[:, None] * n_s[..., 0] + cfg.fisher_pseudo
+    F = scale[..., None, None] * np.einsum("ai,msab,bj->msij", H, cov, H)
+    F = F + cfg.fisher_ridge * np.eye(A - 1)
+    Finv = np.linalg.inv(F)
+    Lc = np.linalg.cholesky(0.5 * (Finv + np.swapaxes(Finv, -1, -2)))
+    B = np.einsum("ai,msij->msaj", H, Lc)
+    return mu, B
+
+
+def _prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, cfg: MCMCConfig) -> dict[str, np.ndarray]:
+    N = np.asarray(N, dtype=np.float64)
+    if N.ndim != 3 or N.shape[1:] != (mdp.n_states, mdp.n_actions):
+        raise InputError(f"counts have shape {N.shape}, expected (tasks, {mdp.n_states}, {mdp.n_actions})")
+    n_traj = np.asarray(n_traj, dtype=np.float64)
+    if cfg.divide:
+        weight = 1.0 / np.maximum(n_traj, 1.0)
+    else:
+        weight = np.ones(N.shape[0])
+    T = np.asarray(mdp.T, dtype=np.float64)
+    S, A = mdp.n_states, mdp.n_actions
+    g = float(mdp.gamma)
+    Pbar = T.mean(axis=1)
+    K0 = g * np.linalg.solve(np.eye(S) - g * Pbar, Pbar)
+    mu, B = whitening(N, weight, cfg)
+    return {"N": N, "weight": weight, "T": T, "K0": K0, "mu": mu, "B": B,
+            "gamma": np.array(g), "eta_alpha": np.array(cfg.eta_alpha),
+            "eta_beta": np.array(cfg.eta_beta)}
+
+
+# ----------------------------------------------------------------------------------------
+# The target in JAX.
+
+
+def _jax():  # type: ignore[no-untyped-def]
+    os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_platform_name", "cpu")
+    return jax
+
+
+def _build_target(d: dict[str, np.ndarray], exact_jacobian: bool):  # type: ignore[no-untyped-def]
+    """Return ``(potential_fn, derived_fn)`` closed over the data ``d``."""
+    jax = _jax()
+    import jax.numpy as jnp
+    from jax.scipy.special import gammaln
+
+    N = jnp.asarray(d["N"])
+    weight = jnp.asarray(d["weight"])
+    T = jnp.asarray(d["T"])
+    K0 = jnp.asarray(d["K0"])
+    mu = jnp.asarray(d["mu"])
+    B = jnp.asarray(d["B"])
+    gamma = float(d["gamma"])
+    eta_a = float(d["eta_alpha"])
+    eta_b = float(d["eta_beta"])
+    M, S, A = d["N"].shape
+    eye = jnp.eye(S)
+
+    def derived(params):  # type: ignore[no-untyped-def]
+        ell = mu + jnp.einsum("msaj,msj->msa", B, params["z"])
+        L = ell.max(axis=2)
+        k0 = jnp.einsum("st,mt->ms", K0, L)
+        D = ell + k0[..., None] - gamma * jnp.einsum("sat,mt->msa", T, L + k0)
+        Dmin = D.min(axis=(1, 2))
+        c_min = -A * Dmin
+        eu = jnp.exp(params["u"])
+        c = c_min + eu
+        # rho = 1/A + D/c written without cancellation at the entry that sets c_min.
+        log_rho = (jnp.log(eu[:, None, None] + A * (D - Dmin[:, None, None]))
+                   - jnp.log(A * c)[:, None, None])
+        return ell, c, log_rho
+
+    def potential(params):  # type: ignore[no-untyped-def]
+        ell, c, log_rho = derived(params)
+        alpha = jnp.exp(params["log_alpha"])
+        beta = jnp.exp(params["log_beta"])
+        logpi = jax.nn.log_softmax(ell, axis=2)
+        loglik = jnp.sum(weight * jnp.sum(N * logpi, axis=(1, 2)))
+        dirichlet = jnp.sum(gammaln(A * alpha) - A * gammaln(alpha)
+                            + (alpha - 1.0) * log_rho.sum(axis=2))
+        c_prior = jnp.sum(jnp.log(beta) - beta * c)
+        log_jac = jnp.sum(-S * (A - 1) * jnp.log(c) + params["u"])
+        if exact_jacobian:
+            greedy = jnp.argmax(ell, axis=2)
+            Pg = jnp.take_along_axis(T[None], greedy[:, :, None, None], axis=2)[:, :, 0, :]
+            _, logdet = jnp.linalg.slogdet(eye[None] - gamma * jax.lax.stop_gradient(Pg))
+            log_jac = log_jac + jnp.sum(logdet)
+        hyper = (jnp.sum(jnp.log(eta_a) - eta_a * alpha + params["log_alpha"])
+                 + jnp.log(eta_b) - eta_b * beta + params["log_beta"])
+        return -(loglik + dirichlet + c_prior + log_jac + hyper)
+
+    return potential, derived
+
+
+def _init_params(M: int, S: int, A: int) -> dict[str, np.ndarray]:
+    return {"z": np.zeros((M, S, A - 1)), "u": np.zeros(M), "log_alpha": np.full(S, np.log(0.1)),
+            "log_beta": np.array(np.log(0.2))}
+
+
+def chain_seed(seed: int, chain: int) -> int:
+    """The chain's PRNG seed: depends only on (seed, chain), not on how chains are run."""
+    return int(np.random.SeedSequence(seed, spawn_key=(chain,)).generate_state(1)[0])
+
+
+def run_chain(chain: int, *, data: dict[str, np.ndarray], cfg: MCMCConfig, seed: int,
+              monitored: np.ndarray, progress: bool = False) -> dict[str, np.ndarray]:
+    """Run one NUTS chain; returns per-chain summaries and traces as numpy arrays."""
+    jax = _jax()
+    import jax.numpy as jnp
+    from numpyro.infer import MCMC, NUTS
+
+    potential, derived = _build_target(data, cfg.exact_jacobian)
+    M, S, A = data["N"].shape
+    kernel = NUTS(potential_fn=potential, max_tree_depth=cfg.max_tree_depth,
+                  target_accept_prob=cfg.target_accept, dense_mass=False)
+    mc = MCMC(kernel, num_warmup=cfg.warmup, num_samples=cfg.draws, num_chains=1,
+              progress_bar=progress, chain_method="sequential")
+    init = {k: jnp.asarray(v) for k, v in _init_params(M, S, A).items()}
+    mc.run(jax.random.PRNGKey(chain_seed(seed, chain)), init_params=init,
+           extra_fields=("accept_prob", "diverging", "num_steps", "adapt_state.step_size"))
+    samples = mc.get_samples()
+    extra = mc.get_extra_fields()
+
+    @jax.jit
+    def summarise(params):  # type: ignore[no-untyped-def]
+        ell, c, log_rho = derived(params)
+        pi = jax.nn.softmax(ell, axis=2)
+        return pi, c, jnp.exp(log_rho)
+
+    pi, c, rho = jax.lax.map(summarise, samples, batch_size=50)
+    pi = np.asarray(pi)
+    mi = monitored
+    return {
+        "policy_mean": pi.mean(axis=0),
+        "reward_mean": np.asarray(rho).mean(axis=0),
+        "c": np.asarray(c),
+        "beta": np.exp(np.asarray(samples["log_beta"])),
+        "alpha_mean": np.exp(np.asarray(samples["log_alpha"])).mean(axis=0),
+        "policy_trace": pi[:, mi[:, 0], mi[:, 1], mi[:, 2]].astype(np.float32),
+        "accept_prob": np.asarray(extra["accept_prob"]).mean(),
+        "step_size": np.asarray(extra["adapt_state.step_size"])[-1],
+        "num_steps_mean": np.asarray(extra["num_steps"]).mean(),
+        "divergences": np.asarray(extra["diverging"]).sum(),
+    }
+
+
+def monitored_entries(N: np.ndarray, min_visits: int = MONITOR_MIN_VISITS) -> np.ndarray:
+    """(task, state, action) of every policy entry at a state visited >= ``min_visits`` times."""
+    visits = N.sum(axis=2)
+    m, s = np.nonzero(visits >= min_visits)
+    A = N.shape[2]
+    return np.stack([np.repeat(m, A), np.repeat(s, A), np.tile(np.arange(A), m.size)], axis=1)
+
+
+def convergence(policy_trace: np.ndarray, c_trace: np.ndarray) -> dict[str, Any]:
+    """Split R-hat and effective sample size (numpyro's definitions) of policy entries and c."""
+    from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
+
+    out: dict[str, Any] = {"monitor_min_visits": MONITOR_MIN_VISITS,
+                           "monitored_entries": int(policy_trace.shape[2])}
+    pt = np.asarray(policy_trace, dtype=np.float64)
+    if pt.shape[2] and pt.shape[0] >= 2:
+        rhat = np.asarray(split_gelman_rubin(pt))
+        ess = np.asarray(effective_sample_size(pt))
+        # An entry that never moves (pi ~ 0 to float precision) has undefined R-hat.
+        ok = np.isfinite(rhat)
+        out["policy_rhat_max"] = float(np.max(rhat[ok])) if ok.any() else float("nan")
+        out["policy_ess_min"] = float(np.min(ess[np.isfinite(ess)])) if ok.any() else float("nan")
+        out["policy_rhat_frac_below_1.05"] = float(np.mean(rhat[ok] <= 1.05)) if ok.any() else 0.0
+    else:
+        out["policy_rhat_max"] = float("nan")
+        out["policy_ess_min"] = float(pt.shape[0] * pt.shape[1]) if pt.shape[2] else float("nan")
+    ct = np.asarray(c_trace, dtype=np.float64)
+    if ct.shape[0] >= 2:
+        out["c_rhat"] = np.asarray(split_gelman_rubin(ct)).tolist()
+    else:
+        out["c_rhat"] = [float("nan")] * ct.shape[2]
+    out["c_ess"] = np.asarray(effective_sample_size(ct)).tolist()
+    return out
+
+
+def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 4,
+        warmup: int = 400, draws: int = 400, divide: bool = False, workers: int | None = None,
+        scheduler: str | None = None, progress: bool = True, **options: Any) -> MCMCResult:
+    """Sample the thesis's posterior with NUTS in policy-logit coordinates (see module doc).
+
+    ``N`` (M, S, A) are per-task state-action counts, ``n_traj`` (M,) the trajectory pieces
+    per task (used only when ``divide``).  Chains are independent tasks for
+    :func:`mergeirl.inference.backends.map_blocks`, so ``workers``/``scheduler`` change
+    where they run, not what they return.
+    """
+    if chains < 1 or warmup < 1 or draws < 4:
+        raise InputError(f"mcmc: need chains >= 1, warmup >= 1, draws >= 4 (got {chains}, {warmup}, {draws})")
+    cfg = MCMCConfig(chains=chains, warmup=warmup, draws=draws, divide=divide, **options)
+    t0 = time.perf_counter()
+    data = _prepare(N, n_traj, mdp, cfg)
+    mon = monitored_entries(data["N"])
+    job = functools.partial(run_chain, data=data, cfg=cfg, seed=seed, monitored=mon)
+    results = [r for _, r in _map_chains(job, chains, workers=workers, scheduler=scheduler,
+                                         progress=progress)]
+    seconds = time.perf_counter() - t0
+    pol_chains = np.stack([r["policy_mean"] for r in results])
+    policy_mean = pol_chains.mean(axis=0)
+    c_trace = np.stack([r["c"] for r in results])
+    ptrace = np.stack([r["policy_trace"] for r in results])
+    diag = convergence(ptrace, c_trace)
+    return MCMCResult(
+        policy=policy_mean,
+        policy_mean=policy_mean,
+        reward_mean=np.stack([r["reward_mean"] for r in results]).mean(axis=0),
+        c_mean=c_trace.mean(axis=(0, 1)),
+        policy_chains=pol_chains,
+        c_trace=c_trace,
+        beta_trace=np.stack([r["beta"] for r in results]),
+        alpha_mean=np.stack([r["alpha_mean"] for r in results]).mean(axis=0),
+        policy_trace=ptrace,
+        monitored=mon,
+        accept_prob=np.array([r["accept_prob"] for r in results]),
+        step_size=np.array([r["step_size"] for r in results]),
+        num_steps_mean=np.array([r["num_steps_mean"] for r in results]),
+        divergences=np.array([r["divergences"] for r in results]),
+        diagnostics=diag,
+        config=cfg,
+        seed=seed,
+        seconds=seconds,
+    )
+
+
+def _map_chains(job: Any, n: int, *, workers: int | None, scheduler: str | None, progress: bool):
+    """Run chains through the shared backend (in order); in-process shows numpyro's bar."""
+    try:
+        from mergeirl.inference.backends import map_blocks
+    except ImportError:  # pragma: no cover - the backend module is part of the package
+        map_blocks = None
+    in_process = (workers is None or workers <= 1) and scheduler is None
+    if in_process or map_blocks is None:
+        for i in range(n):
+            yield i, job(i, progress=progress)
+        return
+    yield from map_blocks(job, n, workers=workers, scheduler=scheduler, progress=progress,
+                          desc="mcmc chains")
+
+
+def mcmc_run(run: Path | str, **options: Any) -> dict[str, Any]:  # filled in below
+    raise NotImplementedError

@@ -1,0 +1,291 @@
+"""The report stage: the thesis's figures and tables for one run, on one self-contained page.
+
+:func:`report_run` reads whatever the run folder holds (``sections.json``,
+``trajectories.parquet``, ``posterior.npz``, ``summary.json``, ``evaluation.json``, extra
+``posterior_seed*.npz``) and writes ``report.html`` with every figure embedded as a base64
+PNG (no external resource) and the same PNGs beside it.  A figure whose inputs are missing
+is replaced by a note naming the stage to run.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mergeirl.errors import InputError
+from mergeirl.io import read_json, write_bytes, write_text
+from mergeirl.report import figures as F
+from mergeirl.report import html as H
+from mergeirl.runfolder import (
+    CONFIG_TOML,
+    EVALUATION_JSON,
+    EXTRACT_JSON,
+    MDP_JSON,
+    POSTERIOR_NPZ,
+    REPORT_HTML,
+    SECTIONS_JSON,
+    SUMMARY_JSON,
+    TRAJECTORIES,
+    load_bounds,
+    load_trajectories,
+    require_run,
+)
+from mergeirl.statespace import StateSpace, thesis
+from mergeirl.tasks import check_bounds, task_counts
+
+__all__ = ["report_run", "EXTERNAL_RESOURCE"]
+
+# What a self-contained page must not hold: a src/href (or CSS url()) that reaches the network.
+EXTERNAL_RESOURCE = re.compile(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:)?//|url\(\s*["']?\s*(?:https?:)?//""",
+                               re.IGNORECASE)
+
+
+def _npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path) as f:
+            return {k: np.array(f[k]) for k in f.files}
+    except Exception as exc:  # numpy raises several types for a corrupt file
+        raise InputError(f"{path}: cannot read ({exc})") from None
+
+
+def _json(path: Path) -> dict[str, Any] | None:
+    return read_json(path) if path.exists() else None
+
+
+def _statespace(run: Path) -> StateSpace:
+    meta = _json(run / MDP_JSON)
+    return StateSpace.from_dict(meta["statespace"]) if meta and "statespace" in meta else thesis()
+
+
+def _profile_from_trajectories(traj: Any, atom: float = 2.5) -> dict[str, np.ndarray]:
+    """Fig 3.4's data when sections.json has none: mean vel/accel per ``atom`` ft of road."""
+    y = traj["y"].to_numpy()
+    keep = (y >= 0) & (y < 1200)
+    k = (y[keep] // atom).astype(np.int64)
+    n = int(np.ceil(1200 / atom))
+    frames = np.bincount(k, minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vel = np.bincount(k, traj["vel"].to_numpy()[keep], minlength=n) / frames
+        acc = np.bincount(k, traj["accel"].to_numpy()[keep], minlength=n) / frames
+    return {"y": (np.arange(n) + 0.5) * atom, "vel": vel, "accel": acc, "frames": frames}
+
+
+def _runs(run: Path, post: dict[str, np.ndarray] | None) -> list[tuple[str, np.ndarray]]:
+    """Policies of independent runs: extra posterior_seed*.npz files (with the main one), else
+    the per-chain means ``policy_chains`` of an MCMC posterior."""
+    extra = sorted(p for p in run.glob("posterior_*.npz") if p.name != POSTERIOR_NPZ)
+    runs: list[tuple[str, np.ndarray]] = []
+    if extra and post is not None and "policy" in post:
+        runs.append(("main", post["policy"]))
+        for p in extra:
+            d = _npz(p)
+            if "policy" in d and d["policy"].shape == post["policy"].shape:
+                runs.append((p.stem.removeprefix("posterior_"), d["policy"]))
+    if len(runs) < 2 and post is not None and "policy_chains" in post:
+        runs = [(f"chain {k}", pc) for k, pc in enumerate(post["policy_chains"])]
+    return runs if len(runs) >= 2 else []
+
+
+def _say(progress: bool, msg: str) -> None:
+    if progress:
+        sys.stderr.write(msg + "\n")
+
+
+def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = None,
+               progress: bool = True) -> Path:
+    """Write ``report.html`` (and the PNGs beside it) for the run folder; return its path.
+
+    ``merge_section`` picks the section drawn by gap block (Fig 4.11); default: the middle
+    one (the thesis's merge task of three).
+    """
+    run = require_run(run)
+    t0 = time.perf_counter()
+    ss = _statespace(run)
+    sections = _json(run / SECTIONS_JSON)
+    summary = _json(run / SUMMARY_JSON)
+    evaluation = _json(run / EVALUATION_JSON)
+    extract = _json(run / EXTRACT_JSON)
+    post = _npz(run / POSTERIOR_NPZ) if (run / POSTERIOR_NPZ).exists() else None
+    traj = load_trajectories(run) if (run / TRAJECTORIES).exists() else None
+    bounds = check_bounds(post["bounds"]) if post is not None and "bounds" in post else load_bounds(run)
+    names = F.section_names(bounds)
+    pngs: list[str] = []
+
+    def fig(fig_obj: Any, name: str, title: str, caption: str) -> str:
+        png = F.png_bytes(fig_obj, dpi=dpi)
+        write_bytes(run / f"{name}.png", png)
+        pngs.append(f"{name}.png")
+        _say(progress, f"report: {name}.png")
+        return H.figure(png, title, caption, f"{name}.png")
+
+    blocks: list[tuple[str, str, str]] = []
+
+    # -- data and sections (Ch. 2-3) --------------------------------------------------------------
+    body = ""
+    if extract:
+        body += H.key_value_table(extract, skip=("config", "inputs", "mergeirl_version"))
+    if sections:
+        body += _section_tables(sections, bounds)
+    else:
+        body += H.note("No sections.json: the whole road is one task (run `mergeirl sections`).")
+    profile = None
+    if sections and sections.get("road_profile"):
+        profile = {k: np.asarray(v, dtype=float) for k, v in sections["road_profile"].items()}
+    elif traj is not None:
+        profile = _profile_from_trajectories(traj)
+    if profile is not None:
+        raw = sections.get("raw_bounds") if sections else None
+        body += fig(F.road_profile(profile["y"], profile["vel"], profile["accel"], bounds,
+                                   np.asarray(raw) if raw else None),
+                    "fig3_4_road_profile", "Fig 3.4",
+                    "Mean velocity and mean acceleration of car A along the road; vertical lines "
+                    "are the section bounds.")
+    else:
+        body += H.note("No road profile: neither sections.json nor trajectories.parquet is present.")
+    blocks.append(("sections", "Task sections (Ch. 3)", body))
+
+    # -- posterior (Ch. 4) ------------------------------------------------------------------------
+    body = ""
+    if post is None:
+        body += H.note("No posterior.npz: run `mergeirl infer` for the reward and policy figures.")
+    else:
+        method = (summary or {}).get("method", "?")
+        if "reward_mean" in post:
+            body += fig(F.matrices(post["reward_mean"], names, ss,
+                                   f"Fig 4.8: expected rewards per section ({method})"),
+                        "fig4_8_rewards", "Fig 4.8",
+                        "Posterior mean reward rho_m(s, a); rows are states, columns actions; "
+                        "each row coloured by its own min..max (Fig 4.7).")
+        if "policy" in post:
+            body += fig(F.matrices(post["policy"], names, ss,
+                                   f"Fig 4.10: policies per section ({method})"),
+                        "fig4_10_policies", "Fig 4.10",
+                        "The policy pi_m(a|s) used by predict and evaluate; each row coloured by "
+                        "its own min..max (Fig 4.9).")
+            m = (len(bounds) // 2) if merge_section is None else int(merge_section)
+            if not 0 <= m < len(bounds):
+                raise InputError(f"merge_section: {m} is not a section (0..{len(bounds) - 1})")
+            label = names[m].replace("\n", " ")
+            body += fig(F.gap_blocks(post["policy"][m], ss, f"Fig 4.11: section {label}, policy by gap block"),
+                        "fig4_11_merge_policy", "Fig 4.11",
+                        "One panel per gap bin; within a panel relative velocity falls from >45 "
+                        "to <-45 ft/s top to bottom; columns are actions.")
+            if "reward_mean" in post:
+                body += fig(F.gap_blocks(post["reward_mean"][m], ss,
+                                         f"Fig 4.11: section {label}, reward by gap block"),
+                            "fig4_11_merge_reward", "Fig 4.11 (reward)",
+                            "The same layout for the posterior mean reward.")
+        runs = _runs(run, post)
+        if runs:
+            body += fig(F.runs_side_by_side(runs, bounds, ss,
+                                            "Fig 4.12: policies from independent runs / chains"),
+                        "fig4_12_runs", "Fig 4.12",
+                        "Each section's policy from every independent run (or MCMC chain), side "
+                        "by side: their differences are the run-to-run spread.")
+        else:
+            body += H.note("Fig 4.12: this run has no independent runs to compare (no "
+                           "posterior_seed*.npz files and no per-chain policies).")
+    blocks.append(("posterior", "Rewards and policies (Ch. 4)", body))
+
+    # -- data support (Fig 5.1) -------------------------------------------------------------------
+    if traj is not None:
+        N, n_traj = task_counts(traj, bounds, ss.n_states, ss.n_actions)
+        body = fig(F.counts_log(N, names, ss), "fig5_1_counts", "Fig 5.1",
+                   "How often each state-action pair is seen per section; gaps are zero counts.")
+        body += H.table(["section", "frames", "trajectory pieces", "states seen"],
+                        [(names[m].replace("\n", " "), int(N[m].sum()), int(n_traj[m]),
+                          int((N[m].sum(1) > 0).sum())) for m in range(len(bounds))])
+    else:
+        body = H.note("No trajectories.parquet: run `mergeirl extract` for the counts figure.")
+    blocks.append(("counts", "State-action counts (Fig 5.1)", body))
+
+    # -- diagnostics and evaluation ---------------------------------------------------------------
+    if summary:
+        body = _diagnostics(summary)
+    else:
+        body = H.note("No summary.json: run `mergeirl infer`.")
+    blocks.append(("diagnostics", "Inference diagnostics", body))
+    body = _evaluation(evaluation) if evaluation else H.note(
+        "No evaluation.json: run `mergeirl evaluate` for held-out scores.")
+    blocks.append(("evaluation", "Held-out evaluation", body))
+    if (run / CONFIG_TOML).exists():
+        blocks.append(("config", "Configuration", f"<pre>{H.esc((run / CONFIG_TOML).read_text())}</pre>"))
+
+    intro = (f"<p>Run folder <code>{H.esc(run.resolve())}</code>: {len(bounds)} section(s), "
+             f"state space {H.esc(ss.name)} ({ss.n_states} states x {ss.n_actions} actions). "
+             f"Figures: {H.esc(', '.join(pngs) or 'none')}.</p>")
+    page = H.page("mergeirl report", intro, blocks)
+    out = write_text(run / REPORT_HTML, page)
+    _say(progress, f"report: {out} ({time.perf_counter() - t0:.1f} s)")
+    return out
+
+
+def _section_tables(sections: dict[str, Any], bounds: np.ndarray) -> str:
+    """Tables 3.1/3.2: the raw split-merge sections and the sections after the adjustment rule."""
+    out = ""
+    raw = sections.get("raw_bounds")
+    if raw:
+        out += H.table(["raw section", "from (ft)", "to (ft)", "length (ft)"],
+                       [(i, lo, hi, hi - lo) for i, (lo, hi) in enumerate(raw)],
+                       caption=f"Table 3.1: sections found by {sections.get('method', '?')} "
+                               "(before adjustment)")
+    support = sections.get("support") or [None] * len(bounds)
+    if isinstance(support, dict):
+        support = support.get("pairs") or support.get("frames") or [None] * len(bounds)
+    if len(support) != len(bounds):
+        support = [None] * len(bounds)
+    names = F.section_names(bounds)
+    out += H.table(["section", "from (ft)", "to (ft)", "length (ft)", "support"],
+                   [(names[i].replace("\n", " "), lo, hi, hi - lo, support[i])
+                    for i, (lo, hi) in enumerate(bounds.tolist())],
+                   caption="Table 3.2: final task sections (after the adjustment rule)")
+    return out
+
+
+def _diagnostics(summary: dict[str, Any]) -> str:
+    head = ["method", "samples", "seed", "ess", "max_weight", "log_evidence", "seconds",
+            "samples_per_second"]
+    out = H.table(["quantity", "value"], [(k, summary.get(k)) for k in head])
+    diag = summary.get("diagnostics")
+    if isinstance(diag, dict):
+        out += "<h3>Convergence</h3>" + H.key_value_table(diag)
+    mc = summary.get("model_comparison")
+    if isinstance(mc, dict):
+        scores = mc.get("scores") or {}
+        out += "<h3>Model comparison</h3>" + H.table(
+            ["sections", "score", "preferred"],
+            [(k, v, "yes" if str(k) == str(mc.get("preferred")) else "") for k, v in scores.items()],
+            caption=f"score: {mc.get('score', '?')}")
+    rest = {k: v for k, v in summary.items()
+            if k not in (*head, "diagnostics", "model_comparison", "config", "mergeirl_version")}
+    if rest:
+        out += "<h3>Other</h3>" + H.key_value_table(rest)
+    return out
+
+
+def _evaluation(ev: dict[str, Any]) -> str:
+    held = ev.get("heldout") or {}
+    acc = ev.get("accuracy") or {}
+    steps = ev.get("steps") or {}
+    split = ev.get("split") or {}
+    out = (f"<p>Vehicles held out from every fit: {H.fmt(split.get('test_vehicles'))} of "
+           f"{H.fmt((split.get('test_vehicles') or 0) + (split.get('train_vehicles') or 0))} "
+           f"(fraction {H.fmt(split.get('fraction'))}, seed {H.fmt(split.get('seed'))}); "
+           f"method {H.esc(ev.get('method', '?'))}.</p>")
+    out += H.table(["model", "log-likelihood per step", "accuracy", "steps"],
+                   [(k, v, acc.get(k), steps.get(k)) for k, v in held.items()])
+    truth = ev.get("truth")
+    if isinstance(truth, dict):
+        pe = truth.get("policy_error") or {}
+        out += "<h3>Against the truth</h3>" + H.table(
+            ["model", "policy error (visit-weighted Hellinger)"], list(pe.items()))
+        out += H.table(["quantity", "value"],
+                       [("relative gap of model to truth (log-lik)", truth.get("relative_gap_to_truth")),
+                        ("section-bound error (ft)", truth.get("bound_error_ft")),
+                        ("section count difference", truth.get("count_difference"))])
+    return out

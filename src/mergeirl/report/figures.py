@@ -1,0 +1,193 @@
+"""The thesis's figures, drawn with matplotlib's object API (Agg canvas, no pyplot state).
+
+Each function takes arrays and returns a :class:`matplotlib.figure.Figure`;
+:func:`png_bytes` renders one to PNG.  Matrices are states x actions and, as in the
+thesis (Figs 4.7 and 4.9), coloured per state: each row is scaled to its own min..max.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from mergeirl.statespace import StateSpace
+
+CMAP = "viridis"
+
+
+def row_scaled(matrix: np.ndarray) -> np.ndarray:
+    """Each row (state) mapped linearly to [0, 1] by its own min..max; constant rows -> 0.5."""
+    x = np.asarray(matrix, dtype=np.float64)
+    lo = x.min(axis=-1, keepdims=True)
+    span = x.max(axis=-1, keepdims=True) - lo
+    return np.where(span > 0, (x - lo) / np.where(span > 0, span, 1.0), 0.5)
+
+
+def section_names(bounds: np.ndarray) -> list[str]:
+    """'section m (lo-hi ft)', with the thesis's task names when there are three sections."""
+    names = ["pre-merge", "merge", "post-merge"] if len(bounds) == 3 else [None] * len(bounds)
+    out = []
+    for m, ((lo, hi), nm) in enumerate(zip(bounds, names, strict=True)):
+        label = f"{m}: {lo:g}-{hi:g} ft"
+        out.append(f"{label}\n{nm}" if nm else label)
+    return out
+
+
+def png_bytes(fig: Figure, dpi: int = 110) -> bytes:
+    """The figure as PNG bytes."""
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return buf.getvalue()
+
+
+def road_profile(y: np.ndarray, vel: np.ndarray, accel: np.ndarray, bounds: np.ndarray,
+                 raw_bounds: np.ndarray | None = None) -> Figure:
+    """Fig 3.4: mean velocity and mean acceleration of car A along the road, with the
+    section bounds (solid; the raw split-merge bounds dashed, when given)."""
+    fig = Figure(figsize=(9, 5.5))
+    ax_v, ax_a = fig.subplots(2, 1, sharex=True)
+    ax_v.plot(y, vel, color="tab:blue", lw=1)
+    ax_v.set_ylabel("mean velocity (ft/s)")
+    ax_a.plot(y, accel, color="tab:red", lw=1)
+    ax_a.axhline(0.0, color="0.6", lw=0.5)
+    ax_a.set_ylabel("mean acceleration (ft/s$^2$)")
+    ax_a.set_xlabel("road position y (ft)")
+    for ax in (ax_v, ax_a):
+        if raw_bounds is not None:
+            for x in np.asarray(raw_bounds)[1:, 0]:
+                ax.axvline(x, color="0.5", ls="--", lw=0.8)
+        for x in np.asarray(bounds)[1:, 0]:
+            ax.axvline(x, color="black", lw=1.2)
+    ax_v.set_title("Fig 3.4: lane-6 profile along the road (solid: section bounds"
+                   + ("; dashed: before adjustment)" if raw_bounds is not None else ")"), fontsize=9)
+    fig.subplots_adjust(left=0.09, right=0.98, top=0.93, bottom=0.1, hspace=0.08)
+    return fig
+
+
+def _gap_ticks(ax, ss: StateSpace, labels: bool) -> None:  # type: ignore[no-untyped-def]
+    """Gap-block labels on the y axis (only where ``labels``: the axes share their ticks)."""
+    R = ss.n_relvel
+    if labels:
+        ax.set_yticks(np.arange(ss.n_gap) * R + (R - 1) / 2)
+        ax.set_yticklabels(ss.gap_labels(), fontsize=6)
+    else:
+        ax.tick_params(labelleft=False)
+    for k in range(1, ss.n_gap):
+        ax.axhline(k * R - 0.5, color="white", lw=0.4)
+
+
+def matrices(arrays: np.ndarray, names: Sequence[str], ss: StateSpace, title: str) -> Figure:
+    """Figs 4.8/4.10: one states x actions panel per matrix (e.g. per section), rows scaled
+    per state.  Rows are grouped in gap blocks of ``n_relvel`` relative-velocity rows."""
+    arrays = np.asarray(arrays)
+    n = arrays.shape[0]
+    width = 1.8 + 1.5 * n
+    fig = Figure(figsize=(width, 9))
+    axes = np.atleast_1d(fig.subplots(1, n, sharey=True))
+    fig.subplots_adjust(left=1.2 / width, right=1 - 0.7 / width, top=0.93, bottom=0.1, wspace=0.12)
+    im = None
+    for k, ax in enumerate(axes):
+        im = ax.imshow(row_scaled(arrays[k]), aspect="auto", cmap=CMAP, vmin=0, vmax=1,
+                       interpolation="nearest")
+        ax.set_title(names[k], fontsize=8)
+        ax.set_xticks(np.arange(ss.n_actions))
+        ax.set_xticklabels(ss.action_labels(), rotation=90, fontsize=6)
+        _gap_ticks(ax, ss, labels=(k == 0))
+    axes[0].set_ylabel("state (gap block, ft; relvel from >45 to <-45 within a block)", fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    if im is not None:
+        cax = fig.add_axes((1 - 0.6 / width, 0.3, 0.12 / width, 0.4))
+        cb = fig.colorbar(im, cax=cax)
+        cb.set_ticks([0, 0.5, 1])
+        cb.set_ticklabels(["min", "mid", "max"], fontsize=7)
+    return fig
+
+
+def gap_blocks(matrix: np.ndarray, ss: StateSpace, title: str) -> Figure:
+    """Fig 4.11: one section's matrix laid out by gap block: one small panel per gap bin,
+    each ``n_relvel`` relative-velocity rows (from >45 down to <-45 ft/s) x actions."""
+    matrix = np.asarray(matrix)
+    G, R = ss.n_gap, ss.n_relvel
+    cols = int(np.ceil(G / 2))
+    fig = Figure(figsize=(1.35 * cols + 1, 5.8))
+    axes = np.atleast_2d(fig.subplots(2, cols)).ravel()
+    scaled = row_scaled(matrix)
+    rl = ss.relvel_labels()
+    for g, ax in enumerate(axes):
+        if g >= G:
+            ax.axis("off")
+            continue
+        ax.imshow(scaled[g * R:(g + 1) * R], aspect="auto", cmap=CMAP, vmin=0, vmax=1,
+                  interpolation="nearest")
+        ax.set_title(f"gap {ss.gap_labels()[g]}", fontsize=7)
+        ax.set_xticks(np.arange(ss.n_actions))
+        ax.set_xticklabels([str(a) for a in range(ss.n_actions)], fontsize=5)
+        ax.set_yticks(np.arange(R))
+        ax.set_yticklabels(rl if g % cols == 0 else [], fontsize=5)
+    acts = ss.action_labels()
+    fig.suptitle(f"{title}  (actions 0-{ss.n_actions - 1}: {acts[0]} ... {acts[-1]})", fontsize=9)
+    # Fixed margins: tight_layout over 14 panels costs more than drawing them.
+    fig.subplots_adjust(left=0.07, right=0.99, top=0.9, bottom=0.05, wspace=0.15, hspace=0.3)
+    return fig
+
+
+def runs_side_by_side(runs: Sequence[tuple[str, np.ndarray]], bounds: np.ndarray, ss: StateSpace,
+                      title: str) -> Figure:
+    """Fig 4.12: the same section's policy from independent runs (or chains) side by side,
+    grouped by section, so that the run-to-run spread is visible."""
+    M, R = len(bounds), len(runs)
+    group = 0.75 * R + 0.4  # inches per section
+    label = 0.9  # inches for the gap labels left of the first group
+    fig = Figure(figsize=(label + group * M, 8.5))
+    ratios = [label + group] + [group] * (M - 1)
+    subs = np.atleast_1d(fig.subfigures(1, M, wspace=0.0, width_ratios=ratios))
+    names = section_names(np.asarray(bounds))
+    for m, sub in enumerate(subs):
+        axes = np.atleast_1d(sub.subplots(1, R, sharey=True))
+        left = (label + 0.1) / ratios[m] if m == 0 else 0.1 / ratios[m]
+        sub.subplots_adjust(left=left, right=1 - 0.3 / ratios[m], top=0.9, bottom=0.02, wspace=0.08)
+        if m > 0:
+            axes[0].set_yticks([])
+        sub.suptitle(names[m].replace("\n", " "), fontsize=8, y=0.96)
+        for r, (label, pol) in enumerate(runs):
+            ax = axes[r]
+            ax.imshow(row_scaled(np.asarray(pol)[m]), aspect="auto", cmap=CMAP, vmin=0, vmax=1,
+                      interpolation="nearest")
+            ax.set_title(label, fontsize=6)
+            ax.set_xticks([])
+            _gap_ticks(ax, ss, labels=(m == 0 and r == 0))
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def counts_log(N: np.ndarray, names: Sequence[str], ss: StateSpace) -> Figure:
+    """Fig 5.1: state-action counts of each section on a log scale (index s * A + a); zero
+    counts leave gaps, as in the thesis."""
+    N = np.asarray(N, dtype=np.float64)
+    M = N.shape[0]
+    fig = Figure(figsize=(10, 1.9 * M + 0.8))
+    axes = np.atleast_1d(fig.subplots(M, 1, sharex=True, squeeze=False)[:, 0])
+    x = np.arange(N.shape[1] * N.shape[2])
+    for m, ax in enumerate(axes):
+        c = N[m].ravel()
+        nz = c > 0
+        ax.vlines(x[nz], 1, c[nz], color="tab:blue", lw=0.6)
+        ax.set_yscale("log")
+        ax.set_ylim(0.8, max(10.0, c.max() * 1.5))
+        ax.set_ylabel("count", fontsize=8)
+        seen = int((N[m].sum(axis=1) > 0).sum())
+        ax.set_title(f"section {names[m].splitlines()[0]}: {int(c.sum())} frames, "
+                     f"{seen}/{ss.n_states} states seen, {int(nz.sum())}/{c.size} state-actions seen",
+                     fontsize=8)
+        for k in range(1, ss.n_gap):
+            ax.axvline(k * ss.n_relvel * ss.n_actions - 0.5, color="0.85", lw=0.5)
+    axes[-1].set_xlabel(f"state-action index (state * {ss.n_actions} + action; grey lines: gap blocks)")
+    fig.suptitle("Fig 5.1: state-action counts per section (log scale)", fontsize=10)
+    fig.subplots_adjust(left=0.07, right=0.99, top=1 - 0.5 / fig.get_figheight(),
+                        bottom=0.45 / fig.get_figheight(), hspace=0.45)
+    return fig

@@ -1,0 +1,859 @@
+"""Task sections along the road (thesis Ch. 3) and the road profile of Fig 3.4.
+
+Car A's road, 0-1200 ft, is cut into *atomic sections* ("atoms") of 2.5 ft, each
+holding its per-state action counts ``counts[atom, state, action]`` (:func:`atom_counts`).
+Two methods group the atoms into contiguous task sections:
+
+* :func:`split_merge` -- the thesis's split-and-merge clustering (Sec. 3.1) with the
+  distance of Eq 3.1 averaged over states, split threshold ``epsilon = 0.2`` and merge
+  threshold ``delta = 0.32``, exactly as DESIGN.md "Sections" states; its raw clusters are
+  the analogue of Table 3.1 and :func:`adjust` turns them into the analogue of Table 3.2 by
+  a stated rule (minimum length, minimum support) instead of the thesis's hand edit.
+* :func:`segment` -- a method with no hand-set threshold: the optimal segmentation of the
+  atoms by dynamic programming, maximising the multinomial log-likelihood of the action
+  given the state in each section, for every number of sections K = 1..max_sections, with
+  K chosen by the data (held-out log-likelihood over vehicle folds, or a BIC penalty).
+
+:func:`road_profile` gives the data of Fig 3.4 and :func:`sections_run` is the run-folder
+stage that writes ``sections.json``.
+
+Unseen states (how Eq 3.1 is averaged over states)
+--------------------------------------------------
+A section with no frame in state s has no action distribution there, and Eq 3.1 is a
+distance between two distributions.  The default rule ``unseen="drop"`` therefore averages
+the per-state Hellinger distance over the states seen on **both** sides -- the literal
+"average of Hellinger distances between corresponding states of both sections" (Sec. 3.1);
+two sections that share no state are at distance NaN.  Imputing the missing side was
+rejected: a uniform distribution adds a distance that measures the imputation, not the
+drivers, and the pooled one gives distance 0, which is the ``unseen="zero"`` rule: the
+mean over all S states with 0 for a state unseen on either side.  That rule shrinks the
+distance of a sparse atom by the share of states it has seen, so its thresholds measure
+data density as much as behaviour; ``unseen="pairs"`` weights each shared state by the
+smaller of its two counts (in a spread: by the atom's count), i.e. averages over
+state-action pairs.  In a spread (atom versus its cluster's pooled distribution) the pooled
+side has seen every state the atom has, so "seen on both sides" means "seen in the atom".
+Atoms with no data are left out of a spread's average over atoms (no evidence either way);
+a cluster with no data has spread 0.
+
+Noise, measured (``benchmarks/bench_sections.py``): a 2.5 ft atom holds a few frames per
+state, and the Hellinger distance of a one- or two-count empirical distribution from the
+truth is 0.3-0.8, so the spread of a *homogeneous* cluster is not near 0 but about 0.3
+(``drop``) on thesis-size simulated data -- above epsilon, so split always runs down to
+single atoms, and close to delta.  Differences between tasks add only 0.05-0.15 on top, so
+whether the thesis's thresholds separate the tasks depends on how many frames an atom
+holds; :func:`segment` has no such threshold.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mergeirl.errors import InputError
+
+ROAD = (0.0, 1200.0)  # ft, thesis Sec. 3.1
+ATOM = 2.5  # ft, thesis Sec. 3.1
+EPSILON = 0.2  # split threshold, thesis Sec. 3.1
+DELTA = 0.32  # merge threshold, thesis Sec. 3.1
+MIN_LENGTH_FT = 50.0
+UNSEEN_RULES = ("zero", "drop", "pairs")
+CRITERIA = ("heldout", "bic")
+METHODS = ("splitmerge", "segment")
+
+ADJUST_RULE = (
+    "while more than one section violates length < min_length_ft or support < min_support "
+    "(state-action pairs), take the violating section with the smallest support (ties: the "
+    "shorter, then the leftmost) and merge it into a neighbour: the only neighbour at either "
+    "end of the road, otherwise the neighbour at the smaller Eq 3.1 distance (into='closest') "
+    "or always the previous one (into='previous', which turns Table 3.1 into Table 3.2)")
+
+
+# --------------------------------------------------------------------------------------------
+# atoms
+# --------------------------------------------------------------------------------------------
+
+def n_atoms_of(road: tuple[float, float] = ROAD, atom: float = ATOM) -> int:
+    """Number of atoms of length ``atom`` that tile ``road`` exactly (an error otherwise)."""
+    lo, hi = float(road[0]), float(road[1])
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise InputError(f"road: must be two finite numbers lo < hi, got {list(road)}")
+    if not (math.isfinite(atom) and atom > 0):
+        raise InputError(f"atom: must be a positive length in ft, got {atom}")
+    n = (hi - lo) / atom
+    if n < 1 or abs(n - round(n)) > 1e-6:
+        raise InputError(f"atom: {atom} ft does not tile the road {[lo, hi]} into whole atoms")
+    return int(round(n))
+
+
+def atom_counts(y: Any, state: Any, action: Any, n_states: int, n_actions: int, *,
+                road: tuple[float, float] = ROAD, atom: float = ATOM) -> np.ndarray:
+    """Per-atom state-action counts ``counts[atom, s, a]`` (int64), thesis Sec. 3.1.
+
+    Atom ``i`` holds positions ``[road[0] + i * atom, road[0] + (i + 1) * atom)``; frames
+    outside the road (or with NaN y) are not counted.  One ``np.bincount`` over all pairs.
+    """
+    n = n_atoms_of(road, atom)
+    y = np.asarray(y, dtype=np.float64)
+    s = np.asarray(state, dtype=np.int64)
+    a = np.asarray(action, dtype=np.int64)
+    if not (y.shape == s.shape == a.shape) or y.ndim != 1:
+        raise ValueError("atom_counts: y, state and action must be 1-d arrays of one length")
+    if s.size and (s.min() < 0 or s.max() >= n_states):
+        raise ValueError(f"atom_counts: states must lie in 0..{n_states - 1}")
+    if a.size and (a.min() < 0 or a.max() >= n_actions):
+        raise ValueError(f"atom_counts: actions must lie in 0..{n_actions - 1}")
+    with np.errstate(invalid="ignore"):
+        keep = (y >= road[0]) & (y < road[1])
+    i = np.minimum(((y[keep] - road[0]) // atom).astype(np.int64), n - 1)
+    flat = (i * n_states + s[keep]) * n_actions + a[keep]
+    c = np.bincount(flat, minlength=n * n_states * n_actions)
+    return c.reshape(n, n_states, n_actions).astype(np.int64)
+
+
+def atoms_to_ft(clusters: Sequence[tuple[int, int]], *, road: tuple[float, float] = ROAD,
+                atom: float = ATOM) -> list[list[float]]:
+    """Atom index ranges ``[(lo, hi), ...]`` as bounds in ft; the last bound is ``road[1]``."""
+    n = n_atoms_of(road, atom)
+    out = []
+    for lo, hi in clusters:
+        out.append([float(road[0] + lo * atom), float(road[1] if hi == n else road[0] + hi * atom)])
+    return out
+
+
+def check_tiling(clusters: Sequence[tuple[int, int]], n_atoms: int) -> None:
+    """Raise ``ValueError`` unless ``clusters`` tile ``0..n_atoms`` with no gap or overlap."""
+    if not clusters or clusters[0][0] != 0 or clusters[-1][1] != n_atoms:
+        raise ValueError(f"sections do not span 0..{n_atoms}: {clusters}")
+    for (lo, hi), (lo2, _) in zip(clusters, list(clusters[1:]) + [(n_atoms, None)], strict=True):
+        if hi <= lo or hi != lo2:
+            raise ValueError(f"sections are not contiguous and non-empty: {clusters}")
+
+
+# --------------------------------------------------------------------------------------------
+# Eq 3.1
+# --------------------------------------------------------------------------------------------
+
+def hellinger(p: Any, q: Any) -> np.ndarray:
+    """Hellinger distance of Eq 3.1 along the last axis: ``sqrt(sum (sqrt p - sqrt q)^2 / 2)``.
+
+    ``p`` and ``q`` are probability vectors (rows summing to 1); the result lies in [0, 1].
+    Computed as ``sqrt(1 - sum sqrt(p q))`` (equal for normalised rows), clipped at 0.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    bc = np.sqrt(p * q).sum(-1)
+    return np.sqrt(np.clip(1.0 - bc, 0.0, None))
+
+
+def _sqrt_dist(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Square roots of the per-state action distributions and the per-state totals."""
+    n_s = counts.sum(-1)
+    p = np.divide(counts, n_s[..., None], out=np.zeros(counts.shape), where=n_s[..., None] > 0)
+    return np.sqrt(p), n_s
+
+
+def _mean_over_states(h: np.ndarray, seen: np.ndarray, unseen: str,
+                      weight: np.ndarray | None = None) -> np.ndarray:
+    """Average per-state distances ``h[..., S]`` by the unseen-state rule (module docstring)."""
+    hs = np.where(seen, h, 0.0).sum(-1)
+    if unseen == "zero":
+        return hs / h.shape[-1]
+    if unseen == "pairs":
+        w = np.where(seen, weight, 0.0)
+        ws = w.sum(-1)
+        return np.divide((h * w).sum(-1), ws, out=np.full(hs.shape, np.nan), where=ws > 0)
+    k = seen.sum(-1)
+    return np.divide(hs, k, out=np.full(hs.shape, np.nan), where=k > 0)
+
+
+def section_distance(counts_a: Any, counts_b: Any, *, unseen: str = "drop") -> float:
+    """Distance between two sections: Eq 3.1 per state, averaged over states.
+
+    ``counts_a``/``counts_b`` are (S, A) state-action counts.  A state unseen on either side
+    is left out (``unseen="drop"``, default; NaN when no state is seen on both sides),
+    contributes 0 over a denominator of all S states (``unseen="zero"``), or the shared
+    states are weighted by the smaller of their two counts (``unseen="pairs"``).  See the
+    module docstring.
+    """
+    _check_unseen(unseen)
+    sa, na = _sqrt_dist(np.asarray(counts_a, dtype=np.float64))
+    sb, nb = _sqrt_dist(np.asarray(counts_b, dtype=np.float64))
+    h = np.sqrt(np.clip(1.0 - (sa * sb).sum(-1), 0.0, None))
+    return float(_mean_over_states(h, (na > 0) & (nb > 0), unseen, np.minimum(na, nb)))
+
+
+def _check_unseen(unseen: str) -> None:
+    if unseen not in UNSEEN_RULES:
+        raise InputError(f"unseen: must be one of {list(UNSEEN_RULES)}, got {unseen!r}")
+
+
+class _Atoms:
+    """Precomputed per-atom square-root distributions and cumulative counts for fast spreads."""
+
+    def __init__(self, counts: np.ndarray, unseen: str) -> None:
+        c = np.asarray(counts)
+        if c.ndim != 3:
+            raise ValueError(f"counts must be (n_atoms, S, A), got shape {c.shape}")
+        if np.any(c < 0):
+            raise ValueError("counts must be non-negative")
+        self.counts = c.astype(np.float64)
+        self.sqrt_p, self.n_s = _sqrt_dist(self.counts)
+        self.seen = self.n_s > 0
+        self.has_data = self.seen.any(-1)
+        self.cum = np.concatenate([np.zeros((1,) + c.shape[1:]), np.cumsum(self.counts, 0)])
+        self.unseen = unseen
+        self.n = c.shape[0]
+
+    def pooled(self, lo: int, hi: int) -> np.ndarray:
+        return self.cum[hi] - self.cum[lo]
+
+    def distances(self, lo: int, hi: int) -> np.ndarray:
+        """Eq 3.1 distance of each atom in ``[lo, hi)`` from the cluster's pooled distribution."""
+        sq_pool, _ = _sqrt_dist(self.pooled(lo, hi))
+        bc = np.einsum("ksa,sa->ks", self.sqrt_p[lo:hi], sq_pool)
+        h = np.sqrt(np.clip(1.0 - bc, 0.0, None))
+        return _mean_over_states(h, self.seen[lo:hi], self.unseen, self.n_s[lo:hi])
+
+    def spread(self, lo: int, hi: int) -> float:
+        """Mean distance of the cluster's atoms (those with data) from its pooled distribution."""
+        if hi - lo < 2:
+            return 0.0
+        has = self.has_data[lo:hi]
+        if not has.any():
+            return 0.0
+        return float(self.distances(lo, hi)[has].mean())
+
+
+# --------------------------------------------------------------------------------------------
+# split and merge (thesis Sec. 3.1)
+# --------------------------------------------------------------------------------------------
+
+def _split(at: _Atoms, lo: int, hi: int, epsilon: float) -> list[tuple[int, int]]:
+    """Split into two equal halves while the spread exceeds epsilon (recursive)."""
+    if hi - lo < 2 or at.spread(lo, hi) <= epsilon:
+        return [(lo, hi)]
+    mid = lo + (hi - lo) // 2
+    return _split(at, lo, mid, epsilon) + _split(at, mid, hi, epsilon)
+
+
+def _merge(at: _Atoms, clusters: list[tuple[int, int]], delta: float) -> list[tuple[int, int]]:
+    """Merge neighbours while the merged spread <= delta (iterative passes, Fig 3.3).
+
+    In one pass each cluster i is merged with cluster i+1 when their union's spread is at
+    most delta, and the pass goes on after the merged pair (pairs, as in Fig 3.3); passes
+    repeat until one merges nothing.
+    """
+    cl = list(clusters)
+    while True:
+        out: list[tuple[int, int]] = []
+        i, merged = 0, False
+        while i < len(cl):
+            if i + 1 < len(cl) and at.spread(cl[i][0], cl[i + 1][1]) <= delta:
+                out.append((cl[i][0], cl[i + 1][1]))
+                i += 2
+                merged = True
+            else:
+                out.append(cl[i])
+                i += 1
+        cl = out
+        if not merged:
+            return cl
+
+
+def split_merge(counts: np.ndarray, *, epsilon: float = EPSILON, delta: float = DELTA,
+                max_rounds: int = 50, unseen: str = "drop",
+                trace: list[dict[str, Any]] | None = None) -> list[tuple[int, int]]:
+    """Split-and-merge clustering of the atoms (thesis Sec. 3.1; DESIGN.md "Sections").
+
+    Starting from one cluster of all atoms, each round splits every cluster into two equal
+    halves (the lower half takes the smaller one when the count is odd) while its spread
+    -- the mean Eq 3.1 distance of its atoms from its pooled action distributions -- exceeds
+    ``epsilon`` (recursively), then merges neighbours while the merged cluster's spread is at
+    most ``delta`` (iteratively, :func:`_merge`).  Rounds repeat until the clusters do not
+    change, a clustering seen before returns (a cycle), or ``max_rounds`` is reached.
+
+    Returns the raw clusters as atom index ranges ``[(lo, hi), ...]`` tiling ``0..n_atoms``
+    (the analogue of Table 3.1).  When ``trace`` is a list, one dict per round is appended:
+    ``{"round", "n_after_split", "cuts_after_split", "after_merge", "stop"}`` (atom indices).
+    """
+    _check_unseen(unseen)
+    if not (epsilon > 0 and math.isfinite(epsilon)):
+        raise InputError(f"epsilon: must be a positive number, got {epsilon}")
+    if not (delta > 0 and math.isfinite(delta)):
+        raise InputError(f"delta: must be a positive number, got {delta}")
+    if max_rounds < 1:
+        raise InputError(f"max_rounds: must be at least 1, got {max_rounds}")
+    at = _Atoms(counts, unseen)
+    clusters = [(0, at.n)]
+    seen = {tuple(clusters)}
+    for r in range(1, max_rounds + 1):
+        split = [piece for lo, hi in clusters for piece in _split(at, lo, hi, epsilon)]
+        merged = _merge(at, split, delta)
+        stop = None
+        if merged == clusters:
+            stop = "converged"
+        elif tuple(merged) in seen:
+            stop = "cycle"
+        elif r == max_rounds:
+            stop = "max_rounds"
+        if trace is not None:
+            trace.append({"round": r, "n_after_split": len(split),
+                          "cuts_after_split": [lo for lo, _ in split[1:]],
+                          "after_merge": [list(c) for c in merged], "stop": stop})
+        clusters = merged
+        seen.add(tuple(clusters))
+        if stop:
+            break
+    return clusters
+
+
+def cluster_spreads(counts: np.ndarray, clusters: Sequence[tuple[int, int]], *,
+                    unseen: str = "drop") -> list[float]:
+    """Spread (mean Eq 3.1 distance of atoms from the pooled distribution) of each cluster."""
+    at = _Atoms(counts, unseen)
+    return [at.spread(lo, hi) for lo, hi in clusters]
+
+
+def neighbour_distances(counts: np.ndarray, clusters: Sequence[tuple[int, int]], *,
+                        unseen: str = "drop") -> list[float | None]:
+    """Eq 3.1 distance between the pooled distributions of each cluster and the next one."""
+    c = np.asarray(counts)
+    out: list[float | None] = []
+    for (lo, hi), (lo2, hi2) in zip(clusters[:-1], clusters[1:], strict=True):
+        d = section_distance(c[lo:hi].sum(0), c[lo2:hi2].sum(0), unseen=unseen)
+        out.append(None if math.isnan(d) else d)
+    return out
+
+
+def default_min_support(n_states: int, n_actions: int) -> int:
+    """Default minimum support: one state-action pair per cell of a section's count table.
+
+    A section with fewer pairs than ``S * A`` cells cannot populate even one action
+    distribution per state on average, so its policy is mostly prior; the thesis merged such
+    a "very sparse" section (0-67.5 ft) by hand.
+    """
+    return int(n_states * n_actions)
+
+
+def adjust(clusters: Sequence[tuple[int, int]], counts: np.ndarray, *,
+           min_length_ft: float = MIN_LENGTH_FT, min_support: int | None = None,
+           atom: float = ATOM, into: str = "closest",
+           unseen: str = "drop") -> list[tuple[int, int]]:
+    """Merge tiny or sparse sections into a neighbour: the stated rule that replaces the
+    thesis's hand edit of Table 3.1 into Table 3.2 (see ``ADJUST_RULE``).
+
+    While more than one section violates ``length < min_length_ft`` or ``support <
+    min_support`` (state-action pairs; default :func:`default_min_support`), the violating
+    section with the smallest support (ties: the shorter, then the leftmost) is merged into a
+    neighbour -- the only one at either end of the road, otherwise the one at the smaller
+    Eq 3.1 distance (``into="closest"``; the previous one when the distance is undefined) or
+    always the previous one (``into="previous"``).  Defaults: 50 ft is about one second of
+    driving at 35 mph, shorter than any manoeuvre a task could stand for, and twice the
+    25 ft tolerance within which the bounds are asked to be found; the thesis removed
+    sections of 2.5, 7.5 and 10 ft and kept ones of 342 ft and more.
+    """
+    c = np.asarray(counts)
+    n = c.shape[0]
+    check_tiling(list(clusters), n)
+    if into not in ("closest", "previous"):
+        raise InputError(f"into: must be 'closest' or 'previous', got {into!r}")
+    if not (min_length_ft >= 0 and math.isfinite(min_length_ft)):
+        raise InputError(f"min_length_ft: must be a non-negative number, got {min_length_ft}")
+    ms = default_min_support(c.shape[1], c.shape[2]) if min_support is None else int(min_support)
+    if ms < 0:
+        raise InputError(f"min_support: must be non-negative, got {min_support}")
+    per_atom = c.reshape(n, -1).sum(1)
+    cum = np.concatenate([[0], np.cumsum(per_atom)])
+    cl = [tuple(map(int, x)) for x in clusters]
+    while len(cl) > 1:
+        sup = [int(cum[hi] - cum[lo]) for lo, hi in cl]
+        length = [(hi - lo) * atom for lo, hi in cl]
+        bad = [i for i in range(len(cl)) if length[i] < min_length_ft - 1e-9 or sup[i] < ms]
+        if not bad:
+            break
+        i = min(bad, key=lambda k: (sup[k], length[k], k))
+        if i == 0:
+            j = 1
+        elif i == len(cl) - 1 or into == "previous":
+            j = i - 1
+        else:
+            here = c[cl[i][0]:cl[i][1]].sum(0)
+            d_prev = section_distance(c[cl[i - 1][0]:cl[i - 1][1]].sum(0), here, unseen=unseen)
+            d_next = section_distance(here, c[cl[i + 1][0]:cl[i + 1][1]].sum(0), unseen=unseen)
+            j = i + 1 if (not math.isnan(d_next)) and (math.isnan(d_prev) or d_next < d_prev) else i - 1
+        a, b = min(i, j), max(i, j)
+        cl[a:b + 1] = [(cl[a][0], cl[b][1])]
+    return [(int(lo), int(hi)) for lo, hi in cl]
+
+
+# --------------------------------------------------------------------------------------------
+# optimal segmentation by dynamic programming (no hand-set threshold)
+# --------------------------------------------------------------------------------------------
+
+def _njit(fn):  # numba is a dependency; the fallback keeps the module importable without it
+    try:
+        from numba import njit
+    except ImportError:  # pragma: no cover
+        return fn
+    return njit(cache=True, nogil=True)(fn)
+
+
+@_njit
+def _heldout_scores(cptr: np.ndarray, cidx: np.ndarray, cval: np.ndarray, sptr: np.ndarray,
+                    sidx: np.ndarray, sval: np.ndarray, n_cells: int, n_states: int,
+                    log_cell: np.ndarray, log_state: np.ndarray,
+                    min_atoms: int) -> np.ndarray:  # pragma: no cover
+    """Held-out score of every segment ``[i, j)``: sum over folds f of
+    ``sum_sa m_f[s,a] log((t_f[s,a] + alpha) / (t_f[s] + A alpha))`` with ``m_f`` the fold's
+    counts and ``t_f`` the counts of the other folds, both over atoms i..j-1.
+
+    Atom j's non-empty cells (s * A + a) are ``cidx[cptr[j]:cptr[j+1]]`` with per-fold counts
+    in the rows of ``cval`` (nnz, F); its non-empty states likewise in ``sidx``/``sval``.
+    Terms are updated incrementally as j grows, touching only the cells of atom j, with logs
+    looked up (``log_cell[x] = log(x + alpha)``, ``log_state[x] = log(x + A alpha)``).
+    """
+    n = cptr.size - 1
+    F = cval.shape[1]
+    out = np.full((n, n + 1), -np.inf)
+    m = np.zeros((n_cells, F), np.int64)
+    tot = np.zeros(n_cells, np.int64)
+    ms = np.zeros((n_states, F), np.int64)
+    tots = np.zeros(n_states, np.int64)
+    for i in range(n):
+        m[:] = 0
+        tot[:] = 0
+        ms[:] = 0
+        tots[:] = 0
+        score = 0.0
+        for j in range(i, n):
+            for p in range(cptr[j], cptr[j + 1]):
+                c = cidx[p]
+                t_old = tot[c]
+                t_new = t_old
+                for f in range(F):
+                    t_new += cval[p, f]
+                for f in range(F):
+                    mo = m[c, f]
+                    mn = mo + cval[p, f]
+                    if mn > 0:
+                        score += mn * log_cell[t_new - mn]
+                        if mo > 0:
+                            score -= mo * log_cell[t_old - mo]
+                        m[c, f] = mn
+                tot[c] = t_new
+            for p in range(sptr[j], sptr[j + 1]):
+                s = sidx[p]
+                t_old = tots[s]
+                t_new = t_old
+                for f in range(F):
+                    t_new += sval[p, f]
+                for f in range(F):
+                    mo = ms[s, f]
+                    mn = mo + sval[p, f]
+                    if mn > 0:
+                        score -= mn * log_state[t_new - mn]
+                        if mo > 0:
+                            score += mo * log_state[t_old - mo]
+                        ms[s, f] = mn
+                tots[s] = t_new
+            if j + 1 - i >= min_atoms:
+                out[i, j + 1] = score
+    return out
+
+
+@_njit
+def _bic_scores(counts: np.ndarray, cptr: np.ndarray, cidx: np.ndarray, sptr: np.ndarray,
+                sidx: np.ndarray, n_actions: int, xlogx: np.ndarray, penalty: float,
+                min_atoms: int) -> np.ndarray:  # pragma: no cover
+    """Penalised in-sample score of every segment ``[i, j)``: the multinomial log-likelihood
+    at the MLE, ``sum_sa n log n - sum_s n_s log n_s``, minus ``penalty`` per state seen in
+    the segment (its ``A - 1`` free parameters times ``log(N) / 2``).  ``xlogx[x] = x log x``.
+    """
+    n, C = counts.shape
+    S = C // n_actions
+    out = np.full((n, n + 1), -np.inf)
+    tot = np.zeros(C, np.int64)
+    tots = np.zeros(S, np.int64)
+    for i in range(n):
+        tot[:] = 0
+        tots[:] = 0
+        score = 0.0
+        for j in range(i, n):
+            for p in range(cptr[j], cptr[j + 1]):
+                c = cidx[p]
+                score -= xlogx[tot[c]]
+                tot[c] += counts[j, c]
+                score += xlogx[tot[c]]
+            for p in range(sptr[j], sptr[j + 1]):
+                s = sidx[p]
+                old = tots[s]
+                add = 0
+                for a in range(n_actions):
+                    add += counts[j, s * n_actions + a]
+                if old == 0:
+                    score -= penalty
+                score += xlogx[old] - xlogx[old + add]
+                tots[s] = old + add
+            if j + 1 - i >= min_atoms:
+                out[i, j + 1] = score
+    return out
+
+
+def _csr(nonzero: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row pointers and column indices of the True entries of a 2-d boolean array."""
+    rows, cols = np.nonzero(nonzero)
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nonzero.shape[0]))])
+    return ptr.astype(np.int64), cols.astype(np.int64)
+
+
+def _dp(score: np.ndarray, max_k: int) -> tuple[dict[int, float], dict[int, list[tuple[int, int]]]]:
+    """Best total score and segmentation for each K = 1..max_k: O(K n^2) over ``score[i, j]``."""
+    n = score.shape[0]
+    best = np.full((max_k + 1, n + 1), -np.inf)
+    arg = np.zeros((max_k + 1, n + 1), np.int64)
+    best[1] = score[0]
+    totals: dict[int, float] = {}
+    cuts: dict[int, list[tuple[int, int]]] = {}
+    for k in range(1, max_k + 1):
+        if k > 1:
+            cand = best[k - 1, :n, None] + score
+            arg[k] = np.argmax(cand, axis=0)
+            best[k] = cand[arg[k], np.arange(n + 1)]
+        if not np.isfinite(best[k, n]):
+            continue
+        segs, j = [], n
+        for kk in range(k, 0, -1):
+            i = int(arg[kk, j]) if kk > 1 else 0
+            segs.append((i, j))
+            j = i
+        totals[k] = float(best[k, n])
+        cuts[k] = segs[::-1]
+    return totals, cuts
+
+
+def random_folds(counts: np.ndarray, n_folds: int = 5, *, seed: int = 0) -> np.ndarray:
+    """Split counts into ``n_folds`` by assigning every state-action pair to a fold uniformly.
+
+    Exact binomial thinning (fold f takes Binomial(rest, 1 / (n_folds - f)) of what is left);
+    a fallback for :func:`segment` when no per-vehicle folds are given.  Pairs of one vehicle
+    are correlated, so :func:`fold_counts` (folds of whole vehicles) is the honest choice.
+    """
+    rng = np.random.default_rng(seed)
+    rest = np.asarray(counts, dtype=np.int64).copy()
+    out = np.zeros((n_folds,) + rest.shape, np.int64)
+    for f in range(n_folds - 1):
+        out[f] = rng.binomial(rest, 1.0 / (n_folds - f))
+        rest -= out[f]
+    out[-1] = rest
+    return out
+
+
+def fold_counts(y: Any, state: Any, action: Any, group: Any, n_states: int, n_actions: int, *,
+                n_folds: int = 5, seed: int = 0, road: tuple[float, float] = ROAD,
+                atom: float = ATOM) -> np.ndarray:
+    """Per-fold atom counts ``(n_folds, n_atoms, S, A)``, folds of whole groups (vehicles).
+
+    Groups are shuffled with ``seed`` and dealt round-robin into folds, so fold sizes differ
+    by at most one group.
+    """
+    if n_folds < 2:
+        raise InputError(f"n_folds: must be at least 2, got {n_folds}")
+    g = pd.factorize(np.asarray(group))[0]
+    n_groups = int(g.max()) + 1 if g.size else 0
+    if n_groups < n_folds:
+        raise InputError(f"n_folds: {n_folds} folds need at least as many vehicles, got {n_groups}")
+    perm = np.random.default_rng(seed).permutation(n_groups)
+    fold_of_group = np.empty(n_groups, np.int64)
+    fold_of_group[perm] = np.arange(n_groups) % n_folds
+    f = fold_of_group[g]
+    y = np.asarray(y, dtype=np.float64)
+    s = np.asarray(state)
+    a = np.asarray(action)
+    return np.stack([atom_counts(y[f == k], s[f == k], a[f == k], n_states, n_actions,
+                                 road=road, atom=atom) for k in range(n_folds)])
+
+
+def loglik(counts: np.ndarray, clusters: Sequence[tuple[int, int]], *, alpha: float = 0.0) -> float:
+    """In-sample log-likelihood of the actions given the states, one policy per cluster.
+
+    Each cluster's policy is its smoothed MLE ``(n_sa + alpha) / (n_s + A alpha)``.
+    """
+    c = np.asarray(counts, dtype=np.float64)
+    total = 0.0
+    for lo, hi in clusters:
+        n = c[lo:hi].sum(0)
+        ns = n.sum(-1, keepdims=True)
+        p = np.divide(n + alpha, ns + n.shape[-1] * alpha, out=np.ones_like(n), where=(n + alpha) > 0)
+        total += float(np.sum(np.where(n > 0, n * np.log(p), 0.0)))
+    return total
+
+
+@dataclass
+class Segmentation:
+    """Result of :func:`segment`; atom index ranges in ``cuts_by_k``, feet in ``bounds_by_k``.
+
+    ``scores[k]`` is the criterion of the best k-section segmentation (held-out
+    log-likelihood in nats summed over folds, or the BIC-penalised log-likelihood);
+    ``loglik[k]`` its in-sample log-likelihood at the sections' MLE; ``k`` the number of
+    sections with the best score (the smallest such k on a tie).
+    """
+
+    k: int
+    criterion: str
+    scores: dict[int, float]
+    loglik: dict[int, float]
+    cuts_by_k: dict[int, list[tuple[int, int]]]
+    bounds_by_k: dict[int, list[list[float]]]
+    config: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cuts(self) -> list[tuple[int, int]]:
+        return self.cuts_by_k[self.k]
+
+    @property
+    def bounds(self) -> list[list[float]]:
+        return self.bounds_by_k[self.k]
+
+
+def segment(counts: np.ndarray, *, max_sections: int = 8, criterion: str = "heldout",
+            folds: np.ndarray | None = None, n_folds: int = 5, alpha: float = 0.5,
+            min_atoms: int = 1, seed: int = 0, road: tuple[float, float] = ROAD,
+            atom: float = ATOM) -> Segmentation:
+    """Optimal contiguous segmentation of the atoms for every K = 1..max_sections.
+
+    Each section has its own policy (a multinomial action distribution per state).  The
+    score of a segmentation is a sum over its sections, so dynamic programming finds the
+    best one for every K exactly in O(K n^2) over a table of all n(n+1)/2 segment scores,
+    which a numba kernel fills incrementally from each atom's non-empty cells:
+
+    * ``criterion="heldout"`` (default): the held-out log-likelihood summed over folds --
+      each fold's actions scored by the section's policy estimated from the other folds,
+      ``(n_sa + alpha) / (n_s + A alpha)`` -- so a section boundary pays for itself only if
+      it predicts unseen drivers better.  ``folds`` (F, n_atoms, S, A) should hold folds of
+      whole vehicles (:func:`fold_counts`); without it pairs are dealt into ``n_folds``
+      random folds (:func:`random_folds`, seeded).
+    * ``criterion="bic"``: the in-sample log-likelihood at the MLE minus
+      ``(A - 1) log(N) / 2`` for each state seen in each section.  Frames of one vehicle are
+      correlated, so BIC tends to keep spurious sections on long trajectories; prefer
+      ``heldout``.
+
+    The number of sections is the K with the best score; ``scores`` reports every K.
+    ``min_atoms`` is the shortest section allowed (1 = no constraint).
+    """
+    if criterion not in CRITERIA:
+        raise InputError(f"criterion: must be one of {list(CRITERIA)}, got {criterion!r}")
+    if max_sections < 1:
+        raise InputError(f"max_sections: must be at least 1, got {max_sections}")
+    if not (alpha > 0 and math.isfinite(alpha)):
+        raise InputError(f"alpha: must be a positive number, got {alpha}")
+    if min_atoms < 1:
+        raise InputError(f"min_atoms: must be at least 1, got {min_atoms}")
+    c = np.asarray(counts)
+    if c.ndim != 3:
+        raise ValueError(f"counts must be (n_atoms, S, A), got shape {c.shape}")
+    c = c.astype(np.int64)
+    n, S, A = c.shape
+    if n != n_atoms_of(road, atom):
+        raise ValueError(f"counts has {n} atoms, the road {list(road)} at {atom} ft has "
+                         f"{n_atoms_of(road, atom)}")
+    flat = c.reshape(n, S * A)
+    cptr, cidx = _csr(flat > 0)
+    sptr, sidx = _csr(c.sum(-1) > 0)
+    total = int(flat.sum())
+    max_k = min(max_sections, n // min_atoms)
+    if criterion == "heldout":
+        if folds is None:
+            folds = random_folds(c, n_folds, seed=seed)
+        fo = np.asarray(folds).astype(np.int64)
+        if fo.ndim != 4 or fo.shape[1:] != c.shape or not np.array_equal(fo.sum(0), c):
+            raise ValueError("folds must be (F, n_atoms, S, A) and sum to counts")
+        log_cell = np.log(np.arange(total + 1) + alpha)
+        log_state = np.log(np.arange(total + 1) + A * alpha)
+        fc = fo.reshape(fo.shape[0], n * S * A)
+        fs = fo.sum(-1).reshape(fo.shape[0], n * S)
+        cval = np.ascontiguousarray(fc[:, (flat > 0).ravel()].T)
+        sval = np.ascontiguousarray(fs[:, (c.sum(-1) > 0).ravel()].T)
+        score = _heldout_scores(cptr, cidx, cval, sptr, sidx, sval, S * A, S, log_cell,
+                                log_state, int(min_atoms))
+        n_f = int(fo.shape[0])
+    else:
+        x = np.arange(total + 1, dtype=np.float64)
+        xlogx = x * np.log(np.where(x > 0, x, 1.0))
+        penalty = 0.5 * (A - 1) * math.log(max(total, 2))
+        score = _bic_scores(flat, cptr, cidx, sptr, sidx, A, xlogx, penalty, int(min_atoms))
+        n_f = 0
+    totals, cuts = _dp(score, max_k)
+    k_best = min(totals, key=lambda k: (-round(totals[k], 9), k))
+    return Segmentation(
+        k=k_best, criterion=criterion, scores=totals,
+        loglik={k: loglik(c, cl) for k, cl in cuts.items()},
+        cuts_by_k=cuts, bounds_by_k={k: atoms_to_ft(cl, road=road, atom=atom) for k, cl in cuts.items()},
+        config={"criterion": criterion, "max_sections": max_sections, "alpha": alpha,
+                "n_folds": n_f, "min_atoms": min_atoms, "seed": seed, "n_pairs": total})
+
+
+# --------------------------------------------------------------------------------------------
+# road profile (Fig 3.4)
+# --------------------------------------------------------------------------------------------
+
+def road_profile(y: Any, vel: Any, accel: Any, *, road: tuple[float, float] = ROAD,
+                 bin_ft: float = 10.0) -> pd.DataFrame:
+    """Mean velocity and mean acceleration of car-A frames per position bin (Fig 3.4).
+
+    Bins are ``[road[0] + k bin_ft, road[0] + (k + 1) bin_ft)``, the last one cut at
+    ``road[1]``.  Columns: ``y`` (bin centre, ft), ``vel`` (ft/s), ``accel`` (ft/s^2), both
+    NaN in a bin without frames, and ``frames`` (frames in the bin).  NaN values are left
+    out of their column's mean.
+    """
+    lo, hi = float(road[0]), float(road[1])
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise InputError(f"road: must be two finite numbers lo < hi, got {list(road)}")
+    if not (math.isfinite(bin_ft) and bin_ft > 0):
+        raise InputError(f"bin_ft: must be a positive length in ft, got {bin_ft}")
+    n = int(math.ceil((hi - lo) / bin_ft - 1e-9))
+    edges = np.minimum(lo + bin_ft * np.arange(n + 1), hi)
+    y = np.asarray(y, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = (y >= lo) & (y < hi)
+    k = np.minimum(((y[keep] - lo) // bin_ft).astype(np.int64), n - 1)
+    out = {"y": (edges[:-1] + edges[1:]) / 2}
+    for name, v in (("vel", vel), ("accel", accel)):
+        x = np.asarray(v, dtype=np.float64)[keep]
+        ok = ~np.isnan(x)
+        num = np.bincount(k[ok], weights=x[ok], minlength=n)
+        den = np.bincount(k[ok], minlength=n)
+        out[name] = np.divide(num, den, out=np.full(n, np.nan), where=den > 0)
+    out["frames"] = np.bincount(k, minlength=n).astype(np.int64)
+    return pd.DataFrame(out)
+
+
+# --------------------------------------------------------------------------------------------
+# the run-folder stage
+# --------------------------------------------------------------------------------------------
+
+def _check_options(method: str, epsilon: float, delta: float, max_sections: int,
+                   criterion: str, n_folds: int, alpha: float, min_length_ft: float,
+                   min_support: int | None, unseen: str, into: str, bin_ft: float) -> None:
+    if method not in METHODS:
+        raise InputError(f"--method: must be one of {list(METHODS)}, got {method!r}")
+    for name, v in (("--epsilon", epsilon), ("--delta", delta), ("alpha", alpha),
+                    ("bin_ft", bin_ft)):
+        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise InputError(f"{name}: must be a positive number, got {v}")
+    if not (math.isfinite(min_length_ft) and min_length_ft >= 0):
+        raise InputError(f"--min-length: must be a non-negative number, got {min_length_ft}")
+    if min_support is not None and min_support < 0:
+        raise InputError(f"--min-support: must be non-negative, got {min_support}")
+    if max_sections < 1:
+        raise InputError(f"--max-sections: must be at least 1, got {max_sections}")
+    if criterion not in CRITERIA:
+        raise InputError(f"--criterion: must be one of {list(CRITERIA)}, got {criterion!r}")
+    if n_folds < 2:
+        raise InputError(f"--folds: must be at least 2, got {n_folds}")
+    _check_unseen(unseen)
+    if into not in ("closest", "previous"):
+        raise InputError(f"into: must be 'closest' or 'previous', got {into!r}")
+
+
+def _support(counts: np.ndarray, clusters: Sequence[tuple[int, int]]) -> list[int]:
+    per_atom = counts.reshape(counts.shape[0], -1).sum(1)
+    return [int(per_atom[lo:hi].sum()) for lo, hi in clusters]
+
+
+def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float = EPSILON,
+                 delta: float = DELTA, atom: float = ATOM, road: tuple[float, float] = ROAD,
+                 min_length_ft: float = MIN_LENGTH_FT, min_support: int | None = None,
+                 max_sections: int = 8, criterion: str = "heldout", n_folds: int = 5,
+                 alpha: float = 0.5, unseen: str = "drop", into: str = "closest",
+                 max_rounds: int = 50, bin_ft: float = 10.0, seed: int = 0,
+                 progress: bool = False) -> dict[str, Any]:
+    """Find the task sections of a run folder and write ``sections.json`` (atomically).
+
+    Reads ``trajectories.parquet`` (y, state, action, vehicle, vel, accel) and the state
+    space of ``mdp.json``.  ``method="splitmerge"``: :func:`split_merge` then :func:`adjust`
+    (``raw_bounds`` = Table 3.1 analogue, ``bounds`` = Table 3.2 analogue).
+    ``method="segment"``: :func:`segment` with folds of whole vehicles (seeded); ``bounds``
+    = ``raw_bounds`` = the best K, and ``bounds_by_k`` holds the best bounds for every K.
+    Returns the dict written: ``method``, ``bounds``, ``raw_bounds`` (ft, tiling ``road``),
+    ``support``/``raw_support`` (state-action pairs per section), ``scores``,
+    ``road_profile`` (Fig 3.4 data), ``config`` and, for ``segment``, ``bounds_by_k`` and
+    ``loglik_by_k`` (keys "1", "2", ...).
+    """
+    from tqdm import tqdm
+
+    from mergeirl.io import write_json
+    from mergeirl.runfolder import SECTIONS_JSON, TRAJECTORIES, load_mdp, load_trajectories
+
+    _check_options(method, epsilon, delta, max_sections, criterion, n_folds, alpha,
+                   min_length_ft, min_support, unseen, into, bin_ft)
+    n_atoms_of(road, atom)
+    run = Path(run)
+    bar = tqdm(total=3, desc="sections", unit="step", disable=not progress)
+    traj = load_trajectories(run)
+    ss = load_mdp(run).statespace
+    S, A = ss.n_states, ss.n_actions
+    y = traj["y"].to_numpy(np.float64)
+    state = traj["state"].to_numpy()
+    action = traj["action"].to_numpy()
+    try:
+        counts = atom_counts(y, state, action, S, A, road=road, atom=atom)
+    except ValueError as exc:
+        raise InputError(f"{run / TRAJECTORIES}: {exc}") from None
+    bar.update()
+    ms = default_min_support(S, A) if min_support is None else int(min_support)
+    config: dict[str, Any] = {
+        "method": method, "road": list(road), "atom": atom, "seed": seed,
+        "n_states": S, "n_actions": A, "n_pairs": int(counts.sum()),
+        "n_vehicles": int(traj["vehicle"].nunique()),
+    }
+    out: dict[str, Any] = {"method": method}
+    if method == "splitmerge":
+        trace: list[dict[str, Any]] = []
+        raw = split_merge(counts, epsilon=epsilon, delta=delta, max_rounds=max_rounds,
+                          unseen=unseen, trace=trace)
+        adj = adjust(raw, counts, min_length_ft=min_length_ft, min_support=ms, atom=atom,
+                     into=into, unseen=unseen)
+        rounds = [{"round": t["round"], "n_after_split": t["n_after_split"],
+                   "cuts_after_split": [road[0] + i * atom for i in t["cuts_after_split"]],
+                   "after_merge": atoms_to_ft(t["after_merge"], road=road, atom=atom),
+                   "stop": t["stop"]} for t in trace]
+        out.update(bounds=atoms_to_ft(adj, road=road, atom=atom),
+                   raw_bounds=atoms_to_ft(raw, road=road, atom=atom),
+                   support=_support(counts, adj), raw_support=_support(counts, raw),
+                   scores={"spread": cluster_spreads(counts, adj, unseen=unseen),
+                           "raw_spread": cluster_spreads(counts, raw, unseen=unseen),
+                           "distance_to_next": neighbour_distances(counts, adj, unseen=unseen),
+                           "stop": trace[-1]["stop"], "rounds": rounds})
+        config.update(epsilon=epsilon, delta=delta, max_rounds=max_rounds, unseen=unseen,
+                      adjust={"rule": ADJUST_RULE, "min_length_ft": min_length_ft,
+                              "min_support": ms, "into": into})
+    else:
+        folds = fold_counts(y, state, action, traj["vehicle"].to_numpy(), S, A,
+                            n_folds=n_folds, seed=seed, road=road, atom=atom)
+        seg = segment(counts, max_sections=max_sections, criterion=criterion, folds=folds,
+                      alpha=alpha, seed=seed, road=road, atom=atom)
+        out.update(bounds=seg.bounds, raw_bounds=seg.bounds, support=_support(counts, seg.cuts),
+                   raw_support=_support(counts, seg.cuts),
+                   scores={str(k): v for k, v in seg.scores.items()},
+                   bounds_by_k={str(k): v for k, v in seg.bounds_by_k.items()},
+                   loglik_by_k={str(k): v for k, v in seg.loglik.items()})
+        config.update(criterion=criterion, max_sections=max_sections, n_folds=n_folds,
+                      folds="whole vehicles, shuffled with seed, dealt round-robin",
+                      alpha=alpha, k=seg.k)
+    bar.update()
+    prof = road_profile(y, traj["vel"].to_numpy(np.float64), traj["accel"].to_numpy(np.float64),
+                        road=road, bin_ft=bin_ft)
+    out["road_profile"] = {c: [None if (isinstance(v, float) and math.isnan(v)) else v
+                               for v in prof[c].tolist()] for c in ("y", "vel", "accel", "frames")}
+    config["road_profile_bin_ft"] = bin_ft
+    out["config"] = config
+    bar.update()
+    bar.close()
+    write_json(run / SECTIONS_JSON, out)
+    return out
