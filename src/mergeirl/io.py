@@ -42,8 +42,9 @@ def _jsonable(obj: Any) -> Any:
         return _jsonable(obj.tolist())
     if isinstance(obj, np.integer):
         return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
+    if isinstance(obj, float | np.floating):
+        # JSON has no NaN/inf: an undefined number (e.g. R-hat of a constant trace) is null.
+        return float(obj) if np.isfinite(obj) else None
     if isinstance(obj, np.bool_):
         return bool(obj)
     if isinstance(obj, Path):

@@ -209,6 +209,7 @@ class _Atoms:
         self.cum = np.concatenate([np.zeros((1,) + c.shape[1:]), np.cumsum(self.counts, 0)])
         self.unseen = unseen
         self.n = c.shape[0]
+        self._spread: dict[tuple[int, int], float] = {}  # rounds revisit the same clusters
 
     def pooled(self, lo: int, hi: int) -> np.ndarray:
         return self.cum[hi] - self.cum[lo]
@@ -224,10 +225,11 @@ class _Atoms:
         """Mean distance of the cluster's atoms (those with data) from its pooled distribution."""
         if hi - lo < 2:
             return 0.0
-        has = self.has_data[lo:hi]
-        if not has.any():
-            return 0.0
-        return float(self.distances(lo, hi)[has].mean())
+        key = (lo, hi)
+        if key not in self._spread:
+            has = self.has_data[lo:hi]
+            self._spread[key] = float(self.distances(lo, hi)[has].mean()) if has.any() else 0.0
+        return self._spread[key]
 
 
 # --------------------------------------------------------------------------------------------
@@ -794,7 +796,6 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
                    min_length_ft, min_support, unseen, into, bin_ft)
     n_atoms_of(road, atom)
     run = Path(run)
-    bar = tqdm(total=3, desc="sections", unit="step", disable=not progress)
     traj = load_trajectories(run)
     ss = load_mdp(run).statespace
     S, A = ss.n_states, ss.n_actions
@@ -805,7 +806,35 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
         counts = atom_counts(y, state, action, S, A, road=road, atom=atom)
     except ValueError as exc:
         raise InputError(f"{run / TRAJECTORIES}: {exc}") from None
-    bar.update()
+    with tqdm(total=2, desc="sections", unit="step", disable=not progress) as bar:
+        out, config = _find_sections(counts, traj, method=method, epsilon=epsilon, delta=delta,
+                                     atom=atom, road=road, min_length_ft=min_length_ft,
+                                     min_support=min_support, max_sections=max_sections,
+                                     criterion=criterion, n_folds=n_folds, alpha=alpha,
+                                     unseen=unseen, into=into, max_rounds=max_rounds,
+                                     seed=seed)
+        bar.update()
+        prof = road_profile(y, traj["vel"].to_numpy(np.float64),
+                            traj["accel"].to_numpy(np.float64), road=road, bin_ft=bin_ft)
+        bar.update()
+    out["road_profile"] = {c: [None if (isinstance(v, float) and math.isnan(v)) else v
+                               for v in prof[c].tolist()] for c in ("y", "vel", "accel", "frames")}
+    config["road_profile_bin_ft"] = bin_ft
+    out["config"] = config
+    write_json(run / SECTIONS_JSON, out)
+    return out
+
+
+def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsilon: float,
+                   delta: float, atom: float, road: tuple[float, float], min_length_ft: float,
+                   min_support: int | None, max_sections: int, criterion: str, n_folds: int,
+                   alpha: float, unseen: str, into: str, max_rounds: int, seed: int
+                   ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The method-specific part of :func:`sections_run`: (result dict, config dict)."""
+    S, A = counts.shape[1:]
+    y = traj["y"].to_numpy(np.float64)
+    state = traj["state"].to_numpy()
+    action = traj["action"].to_numpy()
     ms = default_min_support(S, A) if min_support is None else int(min_support)
     config: dict[str, Any] = {
         "method": method, "road": list(road), "atom": atom, "seed": seed,
@@ -846,14 +875,4 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
         config.update(criterion=criterion, max_sections=max_sections, n_folds=n_folds,
                       folds="whole vehicles, shuffled with seed, dealt round-robin",
                       alpha=alpha, k=seg.k)
-    bar.update()
-    prof = road_profile(y, traj["vel"].to_numpy(np.float64), traj["accel"].to_numpy(np.float64),
-                        road=road, bin_ft=bin_ft)
-    out["road_profile"] = {c: [None if (isinstance(v, float) and math.isnan(v)) else v
-                               for v in prof[c].tolist()] for c in ("y", "vel", "accel", "frames")}
-    config["road_profile_bin_ft"] = bin_ft
-    out["config"] = config
-    bar.update()
-    bar.close()
-    write_json(run / SECTIONS_JSON, out)
-    return out
+    return out, config

@@ -74,6 +74,7 @@ MIN_MERGE_GAP = 8.0  # ft, front and back
 RAMP_END = 905.0  # ft; the ramp lane ends here (ramp cars stop short of it, by IDM's s0)
 RAMP_SHARE = 0.2  # share of the lane-6 vehicles that come from the ramp
 HEAD_SHARE = 0.08
+KNOT_SPACING = 120.0  # s between the desired speed's knots
 ENTRY_WINDOW = 300.0  # ft; entering cars take the mean speed of the lane-6 cars below this
 ENTRY_PULL = 0.15  # weight of the desired speed in an entering car's speed  # share of mainline cars entering as platoon heads
 FRAME0 = 1
@@ -83,9 +84,14 @@ GLOBAL_ANGLE = 0.35  # rad, road direction in the global frame
 
 # true reward (module docstring): a*_m(s) = K_RELVEL (v*_m(gap) - relvel), with the desired
 # closing speed v*_m(gap) = clip((gap - g*_m) / tau_m, -V_OPEN, V_CLOSE)
-K_RELVEL = 1.0  # 1/s: strong relative-speed damping keeps a platoon string-stable
+K_BRAKE = 1.0  # 1/s, response to closing faster than desired
+K_ACCEL = 1.0  # 1/s, response to falling behind
+GAP_DEADBAND = 0.0  # ft around g* where the desired closing speed is zero
 V_OPEN = 8.0  # ft/s, fastest desired opening speed
 V_CLOSE = 15.0  # ft/s, fastest desired closing speed
+SAFE_GAP = 30.0  # ft: below this gap the reward prefers braking
+SAFE_BRAKE = 10.0  # ft/s^2 of extra braking at gap 0
+SAFE_OPENING = 0.3  # share of the safety brake while the gap is opening (relvel < 0)
 SIGMA = 3.5  # ft/s^2, width of the reward's preference around a*
 R_MAX = 0.35  # the largest reward of every state (rows on the simplex)
 VI_EPS = 1e-6  # value iteration stopping eps (thesis uses 0.1; finer so Q is near exact)
@@ -167,11 +173,18 @@ def section_styles(n_sections: int) -> list[TaskStyle]:
 
 
 def desired_accel(ss: StateSpace, style: TaskStyle) -> np.ndarray:
-    """a*(s) = K_RELVEL (clip((gap - g*) / tau, -V_OPEN, V_CLOSE) - relvel) at each state's
-    cell centre (ft/s^2): steer relvel to a desired closing speed that grows with the gap."""
+    """a*(s) at each state's cell centre (ft/s^2): steer relvel toward a desired closing speed
+    that grows with the gap, ``K_RELVEL (clip((gap - g*) / tau, -V_OPEN, V_CLOSE) - relvel)``,
+    plus a safety brake ``-SAFE_BRAKE max(0, 1 - gap / SAFE_GAP)`` below SAFE_GAP (its full
+    strength when not opening, SAFE_OPENING of it when the gap is opening)."""
     gap_c, relvel_c = ss.state_center(np.arange(ss.n_states))
-    v_star = np.clip((gap_c - style.gap_target) / style.tau, -V_OPEN, V_CLOSE)
-    a_star = K_RELVEL * (v_star - relvel_c)
+    off = gap_c - style.gap_target
+    off = np.sign(off) * np.maximum(np.abs(off) - GAP_DEADBAND, 0.0)
+    v_star = np.clip(off / style.tau, -V_OPEN, V_CLOSE)
+    err = v_star - relvel_c  # > 0: the car is slower than it wants relative to its leader
+    a_star = np.where(err > 0, K_ACCEL, K_BRAKE) * err
+    safety = SAFE_BRAKE * np.clip(1.0 - gap_c / SAFE_GAP, 0.0, None)
+    a_star -= np.where(relvel_c >= 0, 1.0, SAFE_OPENING) * safety
     centres = ss.action_center(np.arange(ss.n_actions))
     return np.clip(a_star, centres[0], centres[-1])
 
@@ -218,13 +231,13 @@ def true_model(ss: StateSpace, styles: Sequence[TaskStyle], *, seed: int = 0,
 
 
 def _desired_speed_curve(rng: np.random.Generator, n_knots: int) -> np.ndarray:
-    """Desired speeds (ft/s) at knots 20 s apart, uniform in [25, 55]."""
+    """Desired speeds (ft/s) at knots KNOT_SPACING s apart, uniform in [25, 55]."""
     return rng.uniform(25.0, 55.0, n_knots)
 
 
-def _desired_speed(knots: np.ndarray, t: float, spacing: float = 20.0) -> float:
+def _desired_speed(knots: np.ndarray, t: float, spacing: float | None = None) -> float:
     """Cosine interpolation between knots: smooth, slowly varying, within [25, 55]."""
-    x = t / spacing
+    x = t / (KNOT_SPACING if spacing is None else spacing)
     i = min(int(x), knots.size - 2)
     w = min(max(x - i, 0.0), 1.0)
     w = 0.5 - 0.5 * math.cos(math.pi * w)
@@ -288,7 +301,7 @@ class _Traffic:
         self.ramp_merge_y = rng.uniform(MERGE_ZONE[0], MERGE_ZONE[1] - 20.0, n_ramp)
         self.ramp_speed_off = rng.uniform(-3.0, 1.0, n_ramp)
         self.ramp_dv = rng.uniform(0.0, 6.0, n_ramp)
-        self.knots = _desired_speed_curve(rng, 4 + int(n_main * 3.0 / 20.0) + 50)
+        self.knots = _desired_speed_curve(rng, 4 + int(n_main * 3.0 / KNOT_SPACING) + 50)
         self.order6 = np.empty(0, dtype=np.int64)  # lane-6 vehicle indices, front to back
         self.order7 = np.empty(0, dtype=np.int64)
         self.next_id = 0
@@ -574,7 +587,7 @@ def simulate(*, seed: int = 0, n_vehicles: int = 1500,
         "policies": model["policies"].tolist(),
         "styles": [{"name": s.name, "gap_target": s.gap_target, "tau": s.tau, "c": s.c}
                    for s in styles],
-        "reward_model": {"k_relvel": K_RELVEL, "v_open": V_OPEN, "v_close": V_CLOSE,
+        "reward_model": {"k_brake": K_BRAKE, "k_accel": K_ACCEL, "v_open": V_OPEN, "v_close": V_CLOSE,
                          "sigma": SIGMA},
         "seed": int(seed),
         "n_vehicles": n_vehicles,

@@ -37,10 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _table(bounds: list[list[float]], support: list[int]) -> list[str]:
-    lines = [f"  {'#':>2}  {'lo ft':>8}  {'hi ft':>8}  {'length':>8}  {'support':>9}"]
-    for i, ((lo, hi), n) in enumerate(zip(bounds, support, strict=True)):
-        lines.append(f"  {i:>2}  {lo:>8.1f}  {hi:>8.1f}  {hi - lo:>8.1f}  {n:>9d}")
+def _table(bounds: list[list[float]], support: list[int], max_rows: int = 40) -> list[str]:
+    lines = [f"  {'#':>3}  {'lo ft':>8}  {'hi ft':>8}  {'length':>8}  {'support':>9}"]
+    rows = list(enumerate(zip(bounds, support, strict=True)))
+    shown = rows if len(rows) <= max_rows else rows[:max_rows // 2] + rows[-max_rows // 2:]
+    for k, (i, ((lo, hi), n)) in enumerate(shown):
+        if len(rows) > max_rows and k == max_rows // 2:
+            lines.append(f"  ... {len(rows) - max_rows} more rows in sections.json")
+        lines.append(f"  {i:>3}  {lo:>8.1f}  {hi:>8.1f}  {hi - lo:>8.1f}  {n:>9d}")
     return lines
 
 

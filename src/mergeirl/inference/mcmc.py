@@ -63,10 +63,10 @@ MONITOR_MIN_VISITS = 100
 class MCMCConfig:
     """Sampler settings; the defaults are what the benchmark and the demo use."""
 
-    chains: int = 4
-    warmup: int = 400
-    draws: int = 400
-    max_tree_depth: int = 8
+    chains: int = 2
+    warmup: int = 200
+    draws: int = 150
+    max_tree_depth: int = 6
     target_accept: float = 0.8
     divide: bool = False
     eta_alpha: float = 10.0
@@ -335,8 +335,8 @@ def convergence(policy_trace: np.ndarray, c_trace: np.ndarray) -> dict[str, Any]
     return out
 
 
-def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 4,
-        warmup: int = 400, draws: int = 400, divide: bool = False, workers: int | None = None,
+def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 2,
+        warmup: int = 200, draws: int = 150, divide: bool = False, workers: int | None = None,
         scheduler: str | None = None, progress: bool = True, **options: Any) -> MCMCResult:
     """Sample the thesis's posterior with NUTS in policy-logit coordinates (see module doc).
 
@@ -397,5 +397,119 @@ def _map_chains(job: Any, n: int, *, workers: int | None, scheduler: str | None,
                           desc="mcmc chains")
 
 
-def mcmc_run(run: Path | str, **options: Any) -> dict[str, Any]:  # filled in below
-    raise NotImplementedError
+# ----------------------------------------------------------------------------------------
+# Model comparison: does car A change policy along the road? (the thesis's hypothesis)
+
+
+def heldout_split(traj: Any, fraction: float = 0.2, seed: int = 0) -> tuple[Any, Any]:
+    """Split car-A frames by vehicle (seeded): a fit never sees its held-out vehicles."""
+    vehicles = np.unique(traj["vehicle"].to_numpy())
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
+    n_test = max(1, int(round(fraction * vehicles.size)))
+    test = rng.choice(vehicles, size=n_test, replace=False)
+    is_test = np.isin(traj["vehicle"].to_numpy(), test)
+    return traj[~is_test], traj[is_test]
+
+
+def heldout_loglik(policy: np.ndarray, test: Any, bounds: np.ndarray) -> tuple[float, int]:
+    """Sum of log pi_m(a|s) over held-out frames inside the road, and their number."""
+    from mergeirl.tasks import section_of
+
+    m = section_of(test["y"].to_numpy(), bounds)
+    keep = m >= 0
+    s = test["state"].to_numpy()[keep]
+    a = test["action"].to_numpy()[keep]
+    p = policy[m[keep], s, a]
+    return float(np.sum(np.log(np.maximum(p, 1e-300)))), int(keep.sum())
+
+
+def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
+                     extra: dict[int, np.ndarray] | None = None, fraction: float = 0.2,
+                     seed: int = 0, chains: int = 1, warmup: int = 100, draws: int = 50,
+                     divide: bool = False, progress: bool = True,
+                     **options: Any) -> dict[str, Any]:
+    """Held-out log-likelihood per step of the model with K sections, for each K in ``ks``.
+
+    Vehicles are split (seeded) into training and held-out sets; for each K the best
+    K-section bounds on the *training* data (optimal segmentation,
+    :func:`mergeirl.sections.segment`) are fitted with this sampler and the held-out
+    frames are scored by the posterior mean policy.  ``extra`` adds named candidate bounds
+    (e.g. the run's own sections).  Higher is better; ``preferred`` is the best K.
+    """
+    from mergeirl import sections as sec
+    from mergeirl.tasks import task_counts
+
+    train, test = heldout_split(traj, fraction, seed)
+    ss = mdp.statespace
+    counts = sec.atom_counts(train["y"].to_numpy(), train["state"].to_numpy(),
+                             train["action"].to_numpy(), ss.n_states, ss.n_actions)
+    seg = sec.segment(counts, max_sections=max(ks), seed=seed)
+    candidates = {k: np.asarray(seg.bounds_by_k[k]) for k in ks if k in seg.bounds_by_k}
+    for k, b in (extra or {}).items():
+        candidates.setdefault(int(k), np.asarray(b))
+    scores: dict[str, float] = {}
+    bounds_used: dict[str, list[list[float]]] = {}
+    steps = 0
+    for k, b in sorted(candidates.items()):
+        N, n_traj = task_counts(train, b, ss.n_states, ss.n_actions)
+        res = fit(N, n_traj, mdp, seed=seed, chains=chains, warmup=warmup, draws=draws,
+                  divide=divide, progress=progress, **options)
+        ll, steps = heldout_loglik(res.policy_mean, test, b)
+        scores[str(k)] = ll / max(steps, 1)
+        bounds_used[str(k)] = b.tolist()
+    preferred = int(max(scores, key=lambda key: scores[key]))
+    return {"scores": scores, "preferred": preferred, "score": "heldout_loglik",
+            "per": "step", "heldout_steps": steps, "bounds": bounds_used,
+            "fraction": fraction, "seed": seed,
+            "sampler": {"chains": chains, "warmup": warmup, "draws": draws}}
+
+
+# ----------------------------------------------------------------------------------------
+# Run folder
+
+
+def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, warmup: int = 200,
+             draws: int = 150, divide: bool = False, workers: int | None = None,
+             scheduler: str | None = None, progress: bool = True, compare: bool = True,
+             compare_ks: tuple[int, ...] = (1, 2, 3, 4), compare_warmup: int = 100,
+             compare_draws: int = 50, **options: Any) -> dict[str, Any]:
+    """``mergeirl infer RUN --method mcmc``: fit, compare numbers of sections, write files.
+
+    Writes ``posterior.npz`` (``reward_mean``, ``policy`` = ``policy_mean`` (E[pi]),
+    ``c_mean``, ``policy_chains``, traces of c, beta and monitored policy entries) and
+    ``summary.json`` (with ``diagnostics`` and ``model_comparison``).
+    """
+    from mergeirl import runfolder as rf
+    from mergeirl.io import save_npz, write_json
+    from mergeirl.tasks import task_counts
+
+    traj = rf.load_trajectories(run)
+    mdp = rf.load_mdp(run)
+    bounds = rf.load_bounds(run)
+    ss = mdp.statespace
+    N, n_traj = task_counts(traj, bounds, ss.n_states, ss.n_actions)
+    if N.sum() == 0:
+        raise InputError(f"{run}: no car-A frames inside the sections {bounds.tolist()}")
+    res = fit(N, n_traj, mdp, seed=seed, chains=chains, warmup=warmup, draws=draws,
+              divide=divide, workers=workers, scheduler=scheduler, progress=progress, **options)
+    summary = res.summary()
+    summary.update({"bounds": bounds.tolist(), "n_traj": n_traj.tolist(),
+                    "frames_per_task": N.sum(axis=(1, 2)).astype(int).tolist()})
+    if compare:
+        t0 = time.perf_counter()
+        mc = compare_sections(traj, mdp, ks=tuple(compare_ks), extra={len(bounds): bounds},
+                              seed=seed, warmup=compare_warmup, draws=compare_draws,
+                              divide=divide, progress=progress,
+                              exact_jacobian=res.config.exact_jacobian)
+        mc["seconds"] = time.perf_counter() - t0
+        summary["model_comparison"] = mc
+    run = Path(run)
+    save_npz(run / rf.POSTERIOR_NPZ, method=np.array("mcmc"), reward_mean=res.reward_mean,
+             policy=res.policy, policy_mean=res.policy_mean, c_mean=res.c_mean,
+             bounds=bounds, policy_chains=res.policy_chains, c_trace=res.c_trace,
+             beta_trace=res.beta_trace, alpha_mean=res.alpha_mean,
+             policy_trace=res.policy_trace, monitored=res.monitored, counts=N)
+    summary["config"] = {"seed": seed, "chains": chains, "warmup": warmup, "draws": draws,
+                         "divide": divide, **{k: v for k, v in options.items()}}
+    write_json(run / rf.SUMMARY_JSON, summary)
+    return summary

@@ -1,0 +1,157 @@
+"""Speed and behaviour of mergeirl.sections; prints one JSON object to stdout.
+
+    python benchmarks/bench_sections.py [--pairs 500000] [--seeds 10] [--sim-seeds 3]
+
+* ``timing``: atom counts, split-merge (+ adjust) and the optimal segmentation (held-out
+  and BIC) on about ``--pairs`` state-action pairs over the thesis's 154 x 7 state-action
+  space (numba compile time reported apart).
+* ``hellinger_bias``: the mean Eq 3.1 distance of an n-draw empirical action distribution
+  from the true one, for the simulator's pre-merge policy averaged over states -- why the
+  spread of a homogeneous cluster of 2.5 ft atoms is far from 0.
+* ``noise_floor``: the spread of single-policy data (no task structure at all) as the data
+  grow, for each unseen-state rule.
+* ``single_policy``: how often split-merge and segment split single-policy data, over
+  ``--seeds`` seeds of a direct synthetic generator and ``--sim-seeds`` simulator runs.
+* ``simulated``: both methods on simulated data with bounds 0/440/840/1200 and 0/300/700/1200.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from mergeirl import sections as sec  # noqa: E402
+from mergeirl.statespace import thesis  # noqa: E402
+from test_sections import synth  # noqa: E402  (the tests' direct generator)
+
+SS = thesis()
+S, A = SS.n_states, SS.n_actions
+
+
+def _timed(fn, *args, **kw):
+    t = time.perf_counter()
+    out = fn(*args, **kw)
+    return out, round(time.perf_counter() - t, 3)
+
+
+def timing(pairs: int) -> dict:
+    # warm-up (numba compile or cache load) on a small problem, reported apart
+    small = synth(0, n_vehicles=20, n_states=S)
+    c_small = sec.atom_counts(small["y"], small["state"], small["action"], S, A)
+    _, compile_s = _timed(lambda: (sec.segment(c_small), sec.segment(c_small, criterion="bic")))
+    n_veh = max(10, int(round(pairs / 330)))
+    df = synth(1, n_vehicles=n_veh, n_states=S)
+    y, s, a, v = (df[c].to_numpy() for c in ("y", "state", "action", "vehicle"))
+    counts, t_counts = _timed(sec.atom_counts, y, s, a, S, A)
+    folds, t_folds = _timed(sec.fold_counts, y, s, a, v, S, A)
+    raw, t_sm = _timed(sec.split_merge, counts)
+    adj, t_adj = _timed(sec.adjust, raw, counts)
+    seg_h, t_h = _timed(sec.segment, counts, folds=folds)
+    seg_b, t_b = _timed(sec.segment, counts, criterion="bic")
+    return {"pairs": int(len(df)), "pairs_on_road": int(counts.sum()), "vehicles": n_veh,
+            "n_states": S, "n_actions": A, "compile_or_cache_load_s": compile_s,
+            "atom_counts_s": t_counts, "fold_counts_s": t_folds,
+            "split_merge_s": t_sm, "adjust_s": t_adj, "raw_clusters": len(raw),
+            "sections_after_adjust": len(adj),
+            "segment_heldout_s": t_h, "segment_heldout_k": seg_h.k,
+            "segment_bic_s": t_b, "segment_bic_k": seg_b.k}
+
+
+def hellinger_bias() -> dict:
+    from mergeirl.simulate import section_styles, true_model
+
+    pol = true_model(SS, section_styles(3), seed=0)["policies"][0]  # pre-merge
+    rng = np.random.default_rng(0)
+    out = {}
+    for n in (1, 2, 3, 5, 10, 20, 50, 100):
+        draws = rng.multinomial(n, pol, size=(200, S)) / n
+        out[str(n)] = round(float(sec.hellinger(draws, pol[None]).mean()), 3)
+    return {"policy": "simulator pre-merge, mean over 154 states", "mean_H_by_draws": out}
+
+
+def noise_floor() -> list[dict]:
+    rows = []
+    for n_veh in (250, 500, 1500, 6000, 24000):
+        df = synth(2, n_vehicles=n_veh, n_states=S, single=True)
+        c = sec.atom_counts(df["y"], df["state"], df["action"], S, A)
+        row = {"vehicles": n_veh, "pairs_per_atom": round(float(c.sum() / c.shape[0]), 1),
+               "seen_states_per_atom": round(float((c.sum(-1) > 0).sum(1).mean()), 1)}
+        for u in sec.UNSEEN_RULES:
+            row[f"spread_{u}"] = round(sec.cluster_spreads(c, [(0, c.shape[0])], unseen=u)[0], 3)
+        rows.append(row)
+    return rows
+
+
+def _both(counts, folds) -> dict:
+    trace: list = []
+    raw = sec.split_merge(counts, trace=trace)
+    adj = sec.adjust(raw, counts)
+    seg = sec.segment(counts, folds=folds)
+    segb = sec.segment(counts, criterion="bic")
+    inner = lambda b: [x[0] for x in b[1:]]  # noqa: E731
+    return {"pairs": int(counts.sum()),
+            "splitmerge_raw": len(raw), "splitmerge_stop": trace[-1]["stop"],
+            "splitmerge_rounds": len(trace),
+            "splitmerge_inner": inner(sec.atoms_to_ft(adj)),
+            "splitmerge_whole_road_spread": round(sec.cluster_spreads(counts, [(0, 480)])[0], 3),
+            "segment_heldout_inner": inner(seg.bounds),
+            "segment_bic_inner": inner(segb.bounds)}
+
+
+def _sim(seed: int, bounds, single: bool):
+    from mergeirl.simulate import simulate
+
+    df = simulate(seed=seed, n_vehicles=1500, sections=bounds, single_policy=single).car_a
+    y, s, a, v = (df[c].to_numpy() for c in ("y", "state", "action", "vehicle"))
+    return sec.atom_counts(y, s, a, S, A), sec.fold_counts(y, s, a, v, S, A, seed=seed)
+
+
+def single_policy(seeds: int, sim_seeds: int) -> dict:
+    direct = []
+    for seed in range(seeds):
+        df = synth(100 + seed, n_vehicles=1500, n_states=S, single=True)
+        y, s, a, v = (df[c].to_numpy() for c in ("y", "state", "action", "vehicle"))
+        direct.append(_both(sec.atom_counts(y, s, a, S, A), sec.fold_counts(y, s, a, v, S, A)))
+    sim = [_both(*_sim(seed, (0.0, 440.0, 840.0, 1200.0), True)) for seed in range(sim_seeds)]
+
+    def rate(rows, key):
+        return f"{sum(len(r[key]) > 0 for r in rows)}/{len(rows)}"
+
+    return {"direct_generator": {"runs": direct,
+                                 "splitmerge_splits": rate(direct, "splitmerge_inner"),
+                                 "segment_heldout_splits": rate(direct, "segment_heldout_inner"),
+                                 "segment_bic_splits": rate(direct, "segment_bic_inner")},
+            "simulator": {"runs": sim, "splitmerge_splits": rate(sim, "splitmerge_inner"),
+                          "segment_heldout_splits": rate(sim, "segment_heldout_inner"),
+                          "segment_bic_splits": rate(sim, "segment_bic_inner")}}
+
+
+def simulated(sim_seeds: int) -> dict:
+    out = {}
+    for bounds in ((0.0, 440.0, 840.0, 1200.0), (0.0, 300.0, 700.0, 1200.0)):
+        out["/".join(f"{b:g}" for b in bounds)] = [
+            _both(*_sim(seed, bounds, False)) for seed in range(sim_seeds)]
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--pairs", type=int, default=500_000)
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--sim-seeds", type=int, default=3)
+    args = p.parse_args()
+    out = {"timing": timing(args.pairs), "hellinger_bias": hellinger_bias(),
+           "noise_floor": noise_floor(), "single_policy": single_policy(args.seeds, args.sim_seeds),
+           "simulated": simulated(args.sim_seeds)}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

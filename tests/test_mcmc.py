@@ -1,0 +1,154 @@
+"""Tests of the NUTS sampler in policy-logit coordinates (mergeirl.inference.mcmc)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mergeirl.inference import mcmc
+from mergeirl.mdp import MDP
+from mergeirl.solve import softmax_policy, value_iteration
+from mergeirl.statespace import StateSpace
+
+
+def tiny_mdp(seed: int = 0) -> MDP:
+    """A 3 x 3-state, 7-action MDP with a banded random transition model."""
+    ss = StateSpace(np.array([0.0, 40.0]), np.array([-5.0, 5.0]),
+                    np.array([-9.0, -4.8, -0.6, 0.6, 4.8, 9.0]), gap_range=(-14, 100),
+                    relvel_range=(-20, 20))
+    rng = np.random.default_rng(seed)
+    S, A = ss.n_states, ss.n_actions
+    T = rng.random((S, A, S)) * (np.abs(np.arange(S)[:, None] - np.arange(S)[None]) <= 3)[:, None]
+    T += 5 * np.eye(S)[:, None, :]
+    T /= T.sum(axis=2, keepdims=True)
+    return MDP(T=T, statespace=ss)
+
+
+def tiny_counts(mdp: MDP, seed: int = 1, n: int = 3000, M: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    S, A = mdp.n_states, mdp.n_actions
+    pis = []
+    for _ in range(M):
+        R = rng.dirichlet(np.full(A, 0.5), size=S)
+        _, Q, _ = value_iteration(mdp.T, R, mdp.gamma, eps=1e-6)
+        pis.append(softmax_policy(Q, 5.0))
+    pi = np.array(pis)
+    N = np.zeros((M, S, A))
+    for m in range(M):
+        ns = rng.multinomial(n, np.full(S, 1 / S))
+        for s in range(S):
+            N[m, s] = rng.multinomial(ns[s], pi[m, s])
+    return N, pi
+
+
+def _target(mdp: MDP, N: np.ndarray):
+    cfg = mcmc.MCMCConfig()
+    data = mcmc._prepare(N, np.ones(N.shape[0]), mdp, cfg)
+    return data, mcmc._build_target(data, exact_jacobian=True)
+
+
+def _random_params(rng: np.random.Generator, M: int, S: int, A: int) -> dict[str, np.ndarray]:
+    return {"z": rng.normal(size=(M, S, A - 1)), "u": rng.normal(size=M),
+            "log_alpha": rng.normal(size=S) - 2, "log_beta": np.array(-1.0)}
+
+
+def test_inverse_bellman_map_gives_rewards_whose_optimal_policy_is_the_logits():
+    mdp = tiny_mdp()
+    N, _ = tiny_counts(mdp)
+    data, (_, derived) = _target(mdp, N)
+    rng = np.random.default_rng(3)
+    M, S, A = N.shape
+    for _ in range(3):
+        p = _random_params(rng, M, S, A)
+        ell, c, log_rho = (np.asarray(x) for x in derived(p))
+        rho = np.exp(log_rho)
+        assert np.all(rho > 0)
+        np.testing.assert_allclose(rho.sum(axis=2), 1.0, atol=1e-10)
+        for m in range(M):
+            _, Q, _ = value_iteration(mdp.T, rho[m], mdp.gamma, eps=1e-11)
+            np.testing.assert_allclose(softmax_policy(Q, c[m]), softmax_policy(ell[m], 1.0),
+                                       atol=1e-6)
+        # c is the smallest value that keeps the reward non-negative, plus exp(u)
+        np.testing.assert_allclose(rho.min(axis=(1, 2)), np.exp(p["u"]) / (A * c), rtol=1e-8)
+
+
+def test_log_jacobian_matches_numerical_determinant():
+    """log|det d(rho, c)/d(z, u)| varies between points exactly as the closed form says."""
+    import jax
+    import jax.numpy as jnp
+
+    mdp = tiny_mdp()
+    N, _ = tiny_counts(mdp, M=1)
+    data, (_, derived) = _target(mdp, N)
+    M, S, A = N.shape
+    rng = np.random.default_rng(5)
+
+    def rho_free_and_c(x):
+        z, u = x[:-M], x[-M:]
+        _, c, log_rho = derived({"z": z.reshape(M, S, A - 1), "u": u,
+                                 "log_alpha": jnp.zeros(S), "log_beta": jnp.array(0.0)})
+        return jnp.concatenate([jnp.exp(log_rho)[..., : A - 1].ravel(), c])
+
+    def closed_form(z, u):
+        ell, c, _ = derived({"z": z.reshape(M, S, A - 1), "u": u, "log_alpha": jnp.zeros(S),
+                             "log_beta": jnp.array(0.0)})
+        g = np.asarray(jnp.argmax(ell[0], axis=1))
+        P = mdp.T[np.arange(S), g]
+        return (-S * (A - 1) * np.log(float(c[0])) + float(u[0])
+                + np.linalg.slogdet(np.eye(S) - mdp.gamma * P)[1])
+
+    vals = []
+    for _ in range(3):
+        z = jnp.asarray(rng.normal(size=M * S * (A - 1)))
+        u = jnp.asarray(rng.normal(size=M))
+        J = np.asarray(jax.jacfwd(rho_free_and_c)(jnp.concatenate([z, u])))
+        numeric = np.linalg.slogdet(J)[1]
+        vals.append(numeric - closed_form(z, u))
+    # the difference is the same constant (whitening and basis) at every point
+    assert np.ptp(vals) < 1e-6
+
+
+def test_fit_recovers_policy_and_is_reproducible():
+    mdp = tiny_mdp()
+    N, pi = tiny_counts(mdp, n=6000)
+    kw = dict(seed=11, chains=2, warmup=80, draws=40, max_tree_depth=5, progress=False)
+    a = mcmc.fit(N, np.array([50, 50]), mdp, **kw)
+    b = mcmc.fit(N, np.array([50, 50]), mdp, **kw)
+    np.testing.assert_array_equal(a.policy_mean, b.policy_mean)
+    np.testing.assert_array_equal(a.c_trace, b.c_trace)
+    assert a.policy_mean.shape == N.shape
+    np.testing.assert_allclose(a.policy_mean.sum(axis=2), 1.0, atol=1e-9)
+    h = np.sqrt(np.clip(1 - np.sqrt(a.policy_mean * pi).sum(axis=2), 0, None))
+    w = N.sum(axis=2)
+    assert (h * w).sum() / w.sum() < 0.05
+    assert np.isfinite(a.c_mean).all() and (a.c_mean > 0).all()
+    assert a.summary()["diagnostics"]["monitored_entries"] == a.monitored.shape[0]
+
+
+def test_convergence_diagnostics_detect_stuck_chains():
+    rng = np.random.default_rng(0)
+    good = rng.normal(size=(4, 300, 5))
+    d = mcmc.convergence(good, rng.normal(size=(4, 300, 2)))
+    assert d["policy_rhat_max"] < 1.05 and d["policy_ess_min"] > 300
+    bad = good + np.arange(4)[:, None, None]
+    d = mcmc.convergence(bad, rng.normal(size=(4, 300, 2)))
+    assert d["policy_rhat_max"] > 1.5
+
+
+def test_monitored_entries_are_states_visited_often():
+    N = np.zeros((2, 4, 3))
+    N[0, 1] = [50, 50, 0]
+    N[1, 3] = [10, 0, 0]
+    mon = mcmc.monitored_entries(N, min_visits=100)
+    assert mon.tolist() == [[0, 1, 0], [0, 1, 1], [0, 1, 2]]
+
+
+def test_bad_settings_are_input_errors():
+    from mergeirl.errors import InputError
+
+    mdp = tiny_mdp()
+    N, _ = tiny_counts(mdp)
+    with pytest.raises(InputError):
+        mcmc.fit(N, np.ones(2), mdp, chains=0)
+    with pytest.raises(InputError):
+        mcmc.fit(N[:, :3], np.ones(2), mdp)
