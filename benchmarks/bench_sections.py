@@ -1,6 +1,6 @@
 """Speed and behaviour of mergeirl.sections; prints one JSON object to stdout.
 
-    python benchmarks/bench_sections.py [--pairs 500000] [--seeds 10] [--sim-seeds 3]
+    python benchmarks/bench_sections.py [--pairs 500000] [--seeds 10] [--sim-seeds 10]
 
 * ``timing``: atom counts, split-merge (+ adjust) and the optimal segmentation (held-out
   and BIC) on about ``--pairs`` state-action pairs over the thesis's 154 x 7 state-action
@@ -89,14 +89,19 @@ def noise_floor() -> list[dict]:
     return rows
 
 
-def _both(counts, folds) -> dict:
+def _both(counts, folds, truth=None) -> dict:
     trace: list = []
     raw = sec.split_merge(counts, trace=trace)
     adj = sec.adjust(raw, counts)
     seg = sec.segment(counts, folds=folds)
     segb = sec.segment(counts, criterion="bic")
     inner = lambda b: [x[0] for x in b[1:]]  # noqa: E731
-    return {"pairs": int(counts.sum()),
+    extra = {}
+    if truth is not None:
+        b = [round(x / 2.5) for x in truth]
+        extra["true_section_spreads"] = [round(x, 3) for x in sec.cluster_spreads(
+            counts, list(zip(b[:-1], b[1:], strict=True)))]
+    return {"pairs": int(counts.sum()), **extra,
             "splitmerge_raw": len(raw), "splitmerge_stop": trace[-1]["stop"],
             "splitmerge_rounds": len(trace),
             "splitmerge_inner": inner(sec.atoms_to_ft(adj)),
@@ -133,11 +138,21 @@ def single_policy(seeds: int, sim_seeds: int) -> dict:
                           "segment_bic_splits": rate(sim, "segment_bic_inner")}}
 
 
+def _hits(inner, truth) -> bool:
+    return len(inner) == len(truth) and all(abs(a - b) <= 25.0 for a, b in zip(inner, truth, strict=True))
+
+
 def simulated(sim_seeds: int) -> dict:
     out = {}
     for bounds in ((0.0, 440.0, 840.0, 1200.0), (0.0, 300.0, 700.0, 1200.0)):
-        out["/".join(f"{b:g}" for b in bounds)] = [
-            _both(*_sim(seed, bounds, False)) for seed in range(sim_seeds)]
+        runs = [_both(*_sim(seed, bounds, False), truth=bounds) for seed in range(sim_seeds)]
+        truth = list(bounds[1:-1])
+        out["/".join(f"{b:g}" for b in bounds)] = {
+            "splitmerge_exact_within_25ft": f"{sum(_hits(r['splitmerge_inner'], truth) for r in runs)}/{len(runs)}",
+            "splitmerge_every_true_bound_found": f"{sum(all(any(abs(a - b) <= 25 for a in r['splitmerge_inner']) for b in truth) for r in runs)}/{len(runs)}",
+            "segment_heldout_exact_within_25ft": f"{sum(_hits(r['segment_heldout_inner'], truth) for r in runs)}/{len(runs)}",
+            "segment_bic_exact_within_25ft": f"{sum(_hits(r['segment_bic_inner'], truth) for r in runs)}/{len(runs)}",
+            "runs": runs}
     return out
 
 
@@ -145,7 +160,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--pairs", type=int, default=500_000)
     p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--sim-seeds", type=int, default=3)
+    p.add_argument("--sim-seeds", type=int, default=10)
     args = p.parse_args()
     out = {"timing": timing(args.pairs), "hellinger_bias": hellinger_bias(),
            "noise_floor": noise_floor(), "single_policy": single_policy(args.seeds, args.sim_seeds),

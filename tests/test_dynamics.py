@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from mergeirl import statespace
-from mergeirl.dynamics import band_width, kinematic_step, motion_step, transition_model
+from mergeirl.dynamics import (
+    band_width,
+    kinematic_step,
+    kinematic_step_scalar,
+    motion_step,
+    transition_model,
+)
 
 SS = statespace.thesis()
 DT = 0.1
@@ -52,6 +58,14 @@ def test_motion_step_is_the_relative_kinematic_step() -> None:
     yC1, vC1 = kinematic_step(yC, vC, 0.0, DT)
     assert g1 == pytest.approx(float(yC1 - yA1))
     assert r1 == pytest.approx(float(vA1 - vC1))
+
+
+def test_compiled_step_is_the_same_model() -> None:
+    rng = np.random.default_rng(4)
+    y, v, a = rng.uniform(0, 1600, 200), rng.uniform(0, 70, 200), rng.uniform(-11.2, 11.2, 200)
+    y1, v1 = kinematic_step(y, v, a, DT)
+    for k in range(200):
+        assert kinematic_step_scalar(y[k], v[k], a[k], DT) == (y1[k], v1[k])
 
 
 def test_hand_worked_single_start_point() -> None:

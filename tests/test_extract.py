@@ -107,6 +107,19 @@ def test_fine_statespace_and_lane_option(tmp_path: Path, ngsim_file: Path) -> No
     assert s7["lane_rows"] == 4 and s7["frames"] == 4 and s7["trajectories"] == 1
 
 
+def test_statespace_from_toml(tmp_path: Path, ngsim_file: Path) -> None:
+    pytest.importorskip("mergeirl.dynamics")
+    toml = tmp_path / "coarse.toml"
+    toml.write_text("[statespace]\ngap_edges = [0.0, 50.0, 100.0]\n")
+    run = tmp_path / "run"
+    code = main(["extract", str(ngsim_file), "--run", str(run), "--statespace", str(toml),
+                 "--samples", "10", "--no-progress"])
+    assert code == 0
+    s = json.loads((run / runfolder.EXTRACT_JSON).read_text())
+    assert len(s["frames_per_state"]) == 4 * 11 and s["config"]["statespace"] == "coarse"
+    assert runfolder.load_mdp(run).T.shape == (44, 7, 44)
+
+
 def test_cli_prints_summary_and_path(tmp_path: Path, ngsim_file: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("mergeirl.dynamics")

@@ -91,7 +91,7 @@ def test_native_round_trip_columns_and_dtypes(tmp_path: Path) -> None:
     assert stats.formats == ("native",) and stats.files == (str(path),)
 
 
-@pytest.mark.parametrize("style", ["aligned", "tabs", "single", "crlf", "blank-lines"])
+@pytest.mark.parametrize("style", ["aligned", "tabs", "single", "crlf", "blank-lines", "bom"])
 def test_native_separators(tmp_path: Path, style: str) -> None:
     df = frames_table()
     lines = native_lines(df)
@@ -102,6 +102,8 @@ def test_native_separators(tmp_path: Path, style: str) -> None:
         lines = ["\t".join(ln.split()) for ln in lines]
     elif style == "crlf":
         sep = "\r\n"
+    elif style == "bom":
+        lines[0] = "\ufeff" + lines[0]
     elif style == "blank-lines":
         lines = ["", *lines[:4], "   ", *lines[4:], ""]
     path = write_text(tmp_path / "t.txt", lines, sep)
@@ -205,6 +207,15 @@ def test_csv_periods_reusing_ids_are_told_apart(tmp_path: Path) -> None:
     assert got["vehicle"].nunique() == p1["vehicle"].nunique() + p2["vehicle"].nunique()
     second = got.iloc[len(p1):]
     np.testing.assert_array_equal(second["vehicle"], p2["vehicle"] + ngsim.ID_STRIDE)
+
+
+def test_whitespace_separated_file_with_header(tmp_path: Path) -> None:
+    df = frames_table()
+    header = [ngsim.FIELD_OF[c] for c in ngsim.COLUMNS]
+    path = write_text(tmp_path / "t.txt", ["  ".join(header), *native_lines(df)])
+    got, stats = ngsim.read_frames([path])
+    assert stats.formats == ("csv",)
+    assert_same(got, df)
 
 
 def test_header_detection_needs_vehicle_id(tmp_path: Path) -> None:

@@ -189,7 +189,7 @@ def test_split_merge_splits_recursively_then_merges_back():
     first = trace[0]
     # the 1200 ft road is split well below its three sections before merging
     assert first["n_after_split"] > 3
-    assert len(first["after_merge"]) < first["n_after_split"]
+    assert len(first["cuts_after_merge"]) + 1 < first["n_after_split"]
 
 
 def test_adjust_turns_table_3_1_into_table_3_2():
@@ -335,16 +335,21 @@ def count_tables(draw):
 @given(c=count_tables(), eps=st.floats(0.01, 0.6), delta=st.floats(0.01, 0.8),
        min_len=st.floats(0, 400), min_sup=st.integers(0, 3000),
        unseen=st.sampled_from(["drop", "zero", "pairs"]),
-       criterion=st.sampled_from(["heldout", "bic"]))
-def test_sections_always_tile_the_road(c, eps, delta, min_len, min_sup, unseen, criterion):
+       criterion=st.sampled_from(["heldout", "bic"]), min_atoms=st.integers(1, 200))
+def test_sections_always_tile_the_road(c, eps, delta, min_len, min_sup, unseen, criterion,
+                                       min_atoms):
     raw = split_merge(c, epsilon=eps, delta=delta, unseen=unseen, max_rounds=10)
     check_tiling(raw, N_ATOMS)
     assert_tiles(atoms_to_ft(raw))
     adj = adjust(raw, c, min_length_ft=min_len, min_support=min_sup, unseen=unseen)
     check_tiling(adj, N_ATOMS)
     assert_tiles(atoms_to_ft(adj))
-    seg = segment(c, max_sections=4, criterion=criterion, n_folds=3, seed=1)
+    seg = segment(c, max_sections=4, criterion=criterion, n_folds=3, seed=1, min_atoms=min_atoms)
     assert_tiles(seg.bounds)
+    assert set(seg.bounds_by_k) == set(range(1, min(4, N_ATOMS // min_atoms) + 1))
+    for cuts in seg.cuts_by_k.values():
+        check_tiling(cuts, N_ATOMS)
+        assert all(hi - lo >= min_atoms for lo, hi in cuts)
     for b in seg.bounds_by_k.values():
         assert_tiles(b)
 
@@ -426,6 +431,7 @@ def test_command_prints_the_table_and_the_path(tmp_path, capsys):
     ["sections", "{run}", "--max-sections", "0"],
     ["sections", "{run}", "--method", "kmeans"],
     ["sections", "{run}", "--folds", "1"],
+    ["sections", "{run}", "--segment-min-length", "-5"],
     ["sections", "{empty}"],
 ])
 def test_command_errors_are_one_line_exit_2(tmp_path, capsys, argv):
@@ -449,50 +455,61 @@ def simulated():
     simulate = pytest.importorskip("mergeirl.simulate").simulate
     cache = {}
 
-    def get(sections=(0.0, 440.0, 840.0, 1200.0), single_policy=False):
-        key = (tuple(sections), single_policy)
+    def get(sections=(0.0, 440.0, 840.0, 1200.0), single_policy=False, seed=0):
+        key = (tuple(sections), single_policy, seed)
         if key not in cache:
-            cache[key] = simulate(seed=0, n_vehicles=1500, sections=sections,
-                                  single_policy=single_policy).car_a
+            df = simulate(seed=seed, n_vehicles=1500, sections=sections,
+                          single_policy=single_policy).car_a
+            cache[key] = _sim_counts(df, seed)
         return cache[key]
 
     return get
 
 
-def _sim_counts(df):
+def _sim_counts(df, seed):
     ss = thesis()
     c = atom_counts(df["y"], df["state"], df["action"], ss.n_states, ss.n_actions)
     folds = fold_counts(df["y"], df["state"], df["action"], df["vehicle"], ss.n_states,
-                        ss.n_actions, seed=0)
+                        ss.n_actions, seed=seed)
     return c, folds
 
 
+SIM_BOUNDS = [(0.0, 440.0, 840.0, 1200.0), (0.0, 300.0, 700.0, 1200.0)]
+SIM_SEEDS = range(4)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("bounds", [(0.0, 440.0, 840.0, 1200.0), (0.0, 300.0, 700.0, 1200.0)])
+@pytest.mark.parametrize("bounds", SIM_BOUNDS)
 def test_segment_on_simulated_data(simulated, bounds):
-    c, folds = _sim_counts(simulated(bounds))
-    for criterion in ("heldout", "bic"):
-        seg = segment(c, criterion=criterion, folds=folds)
-        assert seg.k == 3, (criterion, seg.scores)
-        assert_near(seg.bounds, bounds[1:-1])
+    for seed in SIM_SEEDS:
+        c, folds = simulated(bounds, seed=seed)
+        for criterion in ("heldout", "bic"):
+            seg = segment(c, criterion=criterion, folds=folds)
+            assert seg.k == 3, (seed, criterion, seg.scores)
+            assert_near(seg.bounds, bounds[1:-1])
 
 
 @pytest.mark.slow
 def test_both_methods_keep_simulated_single_policy_whole(simulated):
-    c, folds = _sim_counts(simulated(single_policy=True))
-    assert segment(c, folds=folds).k == 1
-    assert segment(c, criterion="bic").k == 1
-    raw = split_merge(c)
-    assert len(adjust(raw, c)) == 1
+    for seed in SIM_SEEDS:
+        c, folds = simulated(single_policy=True, seed=seed)
+        assert segment(c, folds=folds).k == 1
+        assert segment(c, criterion="bic").k == 1
+        assert len(adjust(split_merge(c), c)) == 1
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known limit, measured in benchmarks/bench_sections.py: on thesis-size simulated data the "
-    "spread of a homogeneous cluster is ~0.3 (sampling noise of 2.5 ft atoms) and the "
-    "simulator's neighbouring policies differ by Eq 3.1 ~0.25-0.38, so epsilon 0.2 / delta "
-    "0.32 cannot separate the tasks"))
-@pytest.mark.parametrize("bounds", [(0.0, 440.0, 840.0, 1200.0), (0.0, 300.0, 700.0, 1200.0)])
+@pytest.mark.parametrize("bounds", SIM_BOUNDS)
 def test_split_merge_on_simulated_data(simulated, bounds):
-    c, _ = _sim_counts(simulated(bounds))
-    assert_near(atoms_to_ft(adjust(split_merge(c), c)), bounds[1:-1])
+    """What is true (benchmarks/bench_sections.py, 10 seeds): split-merge finds every true
+    bound within 25 ft, but gives exactly three sections in only about 4 seeds of 10 -- the
+    merge task's noise spread (0.32-0.33) sits just above delta, so it breaks into pieces
+    longer than the adjustment rule removes."""
+    exact = 0
+    for seed in SIM_SEEDS:
+        c, _ = simulated(bounds, seed=seed)
+        inner = inner_bounds(atoms_to_ft(adjust(split_merge(c), c)))
+        for b in bounds[1:-1]:
+            assert min(abs(x - b) for x in inner) <= 25.0, (seed, inner)
+        exact += len(inner) == 2 and all(abs(x - b) <= 25.0 for x, b in zip(inner, bounds[1:-1], strict=True))
+    assert 1 <= exact

@@ -15,8 +15,8 @@ Tables (each optional in a user's file; a missing key takes its default):
   ``truth`` file (a simulator's ``truth.json``).
 * ``[report]`` -- figure resolution.
 
-A value of ``""`` (strings) or ``0`` (``workers``) means "not set / automatic", because TOML
-has no null.  :func:`load_config` validates every key and type and names the offending key
+TOML has no null: ``"auto"`` (``sections.min_support``, ``workers``) and ``""``
+(``scheduler``, ``truth``) mean "not set", passed to the stages as None.  :func:`load_config` validates every key and type and names the offending key
 in its error; :func:`write_config` writes the resolved config (a tiny TOML writer that
 :mod:`tomllib` reads back).
 """
@@ -51,6 +51,16 @@ DEFAULTS: dict[str, Any] = {
         "atom": 2.5,
         "epsilon": 0.2,
         "delta": 0.32,
+        "min_length_ft": 50.0,
+        "min_support": "auto",
+        "into": "closest",
+        "unseen": "drop",
+        "max_rounds": 50,
+        "max_sections": 8,
+        "criterion": "heldout",
+        "n_folds": 5,
+        "alpha": 0.5,
+        "bin_ft": 10.0,
         "seed": 0,
     },
     "infer": {
@@ -60,15 +70,15 @@ DEFAULTS: dict[str, Any] = {
             "samples": 500_000,
             "proposal": "prior",
             "divide": True,
-            "workers": 0,
+            "workers": "auto",
             "scheduler": "",
         },
         "mcmc": {
-            "chains": 4,
-            "warmup": 500,
-            "draws": 500,
+            "chains": 2,
+            "warmup": 200,
+            "draws": 150,
             "divide": False,
-            "workers": 0,
+            "workers": "auto",
             "scheduler": "",
         },
     },
@@ -84,8 +94,11 @@ DEFAULTS: dict[str, Any] = {
 
 METHODS = ("mcmc", "lw")
 
-# Keys whose "unset" value ("" or 0) is passed to the stages as None (automatic).
-_UNSET_IS_NONE = {"workers", "scheduler", "truth"}
+AUTO = "auto"
+# Keys that take "auto" (-> None) or a value of this type.
+AUTO_OR = {"min_support": int, "workers": int}
+# String keys whose empty value means "not set" (-> None).
+EMPTY_IS_NONE = {"scheduler", "truth"}
 
 
 def defaults() -> dict[str, Any]:
@@ -107,6 +120,11 @@ def _typename(value: Any) -> str:
 
 def _check_value(where: str, default: Any, value: Any) -> Any:
     """``value`` if it has the type of ``default`` (ints widen to floats), else InputError."""
+    key = where.rsplit(".", 1)[-1]
+    if key in AUTO_OR and default == AUTO:
+        if value == AUTO or (isinstance(value, AUTO_OR[key]) and not isinstance(value, bool)):
+            return value
+        raise InputError(f"{where}: must be \"auto\" or {_typename(AUTO_OR[key]())}, got {value!r}")
     if isinstance(default, bool):
         ok = isinstance(value, bool)
     elif isinstance(default, int):
@@ -200,6 +218,7 @@ def load_config(path: Path | str | None = None, overrides: Mapping[str, Any] | N
             raise InputError(f"{path}: not valid TOML ({exc})") from None
         try:
             _merge("", cfg, data)
+            _validate(cfg)
         except InputError as exc:
             raise InputError(f"{path}: {exc}") from None
     if overrides:
@@ -215,14 +234,15 @@ def set_seed(cfg: dict[str, Any], seed: int) -> dict[str, Any]:
     return cfg
 
 
+def _unset(key: str, value: Any) -> Any:
+    if (key in AUTO_OR and value == AUTO) or (key in EMPTY_IS_NONE and value == ""):
+        return None
+    return value
+
+
 def stage_options(cfg: dict[str, Any], table: str) -> dict[str, Any]:
     """Keyword options for a stage from one table: unset values become None, sub-tables dropped."""
-    out = {}
-    for key, value in cfg[table].items():
-        if isinstance(value, dict):
-            continue
-        out[key] = None if key in _UNSET_IS_NONE and value in ("", 0) else value
-    return out
+    return {k: _unset(k, v) for k, v in cfg[table].items() if not isinstance(v, dict)}
 
 
 def infer_options(cfg: dict[str, Any], method: str | None = None) -> tuple[str, dict[str, Any]]:
@@ -231,8 +251,7 @@ def infer_options(cfg: dict[str, Any], method: str | None = None) -> tuple[str, 
     if method not in METHODS:
         raise InputError(f"infer.method: must be one of {', '.join(METHODS)}, got {method!r}")
     opts = {"seed": cfg["infer"]["seed"]}
-    for key, value in cfg["infer"][method].items():
-        opts[key] = None if key in _UNSET_IS_NONE and value in ("", 0) else value
+    opts.update({k: _unset(k, v) for k, v in cfg["infer"][method].items()})
     return method, opts
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numba
 import numpy as np
 
 from mergeirl.mdp import DT
@@ -29,8 +30,17 @@ from mergeirl.statespace import StateSpace
 DEFAULT_SAMPLES = 1000  # thesis Fig 2.5: "for 1000 iterations"
 
 
+@numba.njit(cache=True, nogil=True)
+def kinematic_step_scalar(y: float, v: float, accel: float, dt: float) -> tuple[float, float]:
+    """One constant-acceleration step of one car, compiled: the simulator's motion model."""
+    return y + v * dt + 0.5 * accel * dt * dt, v + accel * dt
+
+
 def kinematic_step(y: Any, v: Any, accel: Any, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
-    """One constant-acceleration step of a car: ``(y + v dt + a dt^2/2, v + a dt)``."""
+    """One constant-acceleration step of a car: ``(y + v dt + a dt^2/2, v + a dt)``.
+
+    The same expression as :func:`kinematic_step_scalar`, on arrays.
+    """
     y = np.asarray(y, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     a = np.asarray(accel, dtype=np.float64)

@@ -125,11 +125,13 @@ def policy_error(policy: np.ndarray, bounds: Any, true_policy: np.ndarray, true_
     keep = (m >= 0) & (mt >= 0)
     if not keep.any():
         return float("nan")
+    policy, true_policy = np.asarray(policy), np.asarray(true_policy)
+    M, Mt, S = policy.shape[0], true_policy.shape[0], policy.shape[1]
     s = traj["state"].to_numpy()[keep].astype(np.int64)
-    # Distances per distinct (fitted section, true section, state), weighted by visits.
-    key = np.stack([m[keep], mt[keep], s], axis=1)
-    uniq, weight = np.unique(key, axis=0, return_counts=True)
-    d = hellinger(np.asarray(policy)[uniq[:, 0], uniq[:, 2]], np.asarray(true_policy)[uniq[:, 1], uniq[:, 2]])
+    # Visits per (fitted section, true section, state), and the distance at each.
+    key = (m[keep] * Mt + mt[keep]) * S + s
+    weight = np.bincount(key, minlength=M * Mt * S).reshape(M, Mt, S)
+    d = hellinger(policy[:, None], true_policy[None, :])
     return float(np.sum(weight * d) / np.sum(weight))
 
 
@@ -182,10 +184,11 @@ def _summary_of(result: Any) -> dict[str, Any]:
 
 
 def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.ndarray] | None = None,
-             fraction: float = 0.2, seed: int = 0, method: str = "mcmc", smoothing: float = 1.0,
+             fraction: float = 0.2, split_seed: int = 0, method: str = "mcmc", smoothing: float = 1.0,
              fitter: Fitter | None = None, progress: bool = True, **fit_options: Any) -> dict[str, Any]:
-    """Split ``traj`` by vehicle, fit the model (per section) and the pooled model (whole road)
-    on the training vehicles with ``method`` and ``fit_options``, and score them, the
+    """Split ``traj`` by vehicle (``fraction`` held out, seeded by ``split_seed``), fit the
+    model (per section) and the pooled model (whole road) on the training vehicles with
+    ``method`` and ``fit_options`` (``seed`` among them seeds the fits), and score them, the
     empirical and uniform baselines (and, with ``truth``, the true policies) on the held-out
     vehicles.  ``fitter(method, N, n_traj, mdp, **options)`` defaults to
     :func:`mergeirl.inference.fit`.  Returns the content of ``evaluation.json``.
@@ -193,7 +196,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     fitter = fitter or _default_fitter
     b = check_bounds(bounds)
     S, A = mdp.n_states, mdp.n_actions
-    train, test = heldout_split(traj, fraction, seed)
+    train, test = heldout_split(traj, fraction, split_seed)
     say = _say if progress else (lambda *_: None)
 
     N, n_traj = task_counts(train, b, S, A)
@@ -235,7 +238,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
         "split": {
             "by": "vehicle",
             "fraction": fraction,
-            "seed": seed,
+            "seed": split_seed,
             "train_vehicles": int(train["vehicle"].nunique()),
             "test_vehicles": int(test["vehicle"].nunique()),
             "train_frames": int(len(train)),
@@ -273,42 +276,48 @@ def _say(msg: str) -> None:
     sys.stderr.flush()
 
 
+# Fit options read from a summary.json's top level when it has no "options"/"config" table.
+_RECORDED_KEYS = ("seed", "chains", "warmup", "draws", "divide")
+
+
 def fit_settings_of(run: Path) -> tuple[str | None, dict[str, Any]]:
     """The method and fit options recorded in the run's ``summary.json`` (None, {} when absent)."""
     path = run / SUMMARY_JSON
     if not path.exists():
         return None, {}
     summary = read_json(path)
-    opts = summary.get("options") or summary.get("config") or {}
+    opts = summary.get("options") or summary.get("config")
+    if not isinstance(opts, dict):
+        opts = {k: summary[k] for k in _RECORDED_KEYS if summary.get(k) is not None}
     return summary.get("method"), {k: v for k, v in opts.items() if k != "method"}
 
 
 def evaluate_run(run: Path | str, *, truth: Path | str | None = None, fraction: float = 0.2,
                  seed: int = 0, method: str | None = None, progress: bool = True,
-                 **fit_options: Any) -> dict[str, Any]:
+                 fit_seed: int | None = None, **fit_options: Any) -> dict[str, Any]:
     """:func:`evaluate` on a run folder; writes ``evaluation.json`` and returns its content.
 
-    ``method`` and ``fit_options`` default to those of the run's ``summary.json`` (the
-    ``infer`` stage's), else ``mcmc`` with its defaults.
+    ``seed`` seeds the held-out split; ``fit_seed`` the refits.  ``method``, ``fit_seed`` and
+    ``fit_options`` default to those recorded in the run's ``summary.json`` (the ``infer``
+    stage's; for another method, that method's defaults), else ``mcmc`` with its defaults.
     """
     run = require_run(run)
     traj = load_trajectories(run)
     mdp = load_mdp(run)
     bounds = load_bounds(run)
     recorded_method, recorded = fit_settings_of(run)
-    if method is None:
-        method = recorded_method or "mcmc"
-        options = {**recorded, **fit_options}
-    else:
-        options = {**(recorded if method == recorded_method else {}), **fit_options}
+    method = method or recorded_method or "mcmc"
+    options = {**(recorded if method == recorded_method else {}), **fit_options}
     options.pop("progress", None)
+    recorded_seed = options.pop("seed", None)
+    options["seed"] = fit_seed if fit_seed is not None else (recorded_seed if recorded_seed is not None else 0)
     truth_arrays = load_truth(truth) if truth is not None else None
-    out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, seed=seed,
+    out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, split_seed=seed,
                    method=method, progress=progress, **options)
     if truth is not None:
         out["truth"]["file"] = str(truth)
     out["config"] = {"fraction": fraction, "seed": seed, "method": method,
-                     "truth": str(truth) if truth is not None else None, **options}
+                     "truth": str(truth) if truth is not None else None, "fit_options": options}
     write_json(run / EVALUATION_JSON, _finite(out))
     return out
 

@@ -77,7 +77,7 @@ def extract_run(inputs: Sequence[Path | str], run: Path | str, *, lane: int = 6,
     frames_per_state, states_visited, config.
     """
     t_start = time.perf_counter()
-    files = [Path(p) for p in inputs]
+    files = [Path(inputs)] if isinstance(inputs, str | Path) else [Path(p) for p in inputs]
     if not files:
         raise InputError("extract: give at least one input file")
     for p in files:

@@ -34,17 +34,35 @@ def _empty() -> pd.DataFrame:
                                      else np.float64) for c in OUTPUT_COLUMNS})
 
 
-def _row_index(vehicle: np.ndarray, frame: np.ndarray) -> tuple[pd.Index, int, int]:
-    """A hash index of every row's (vehicle, frame) pair as one int64 key."""
-    lo = int(frame.min())
-    span = int(frame.max()) - lo + 1
-    if int(np.abs(vehicle).max()) >= (2**62) // span:
-        raise ValueError("car_a_frames: vehicle ids too large to key with frames")
-    index = pd.Index(vehicle * span + (frame - lo))
-    if not index.is_unique:
-        raise ValueError("car_a_frames: frames has repeated (vehicle, frame) rows; "
-                         "drop them first (ngsim.read_frames does)")
-    return index, span, lo
+class _RowFinder:
+    """Row positions of (vehicle, frame) pairs, by binary search over the sorted pair keys
+    (several times faster than a hash lookup at NGSIM sizes)."""
+
+    def __init__(self, vehicle: np.ndarray, frame: np.ndarray) -> None:
+        self.lo = int(frame.min())
+        self.span = int(frame.max()) - self.lo + 1
+        if int(np.abs(vehicle).max()) >= (2**62) // self.span:
+            raise ValueError("car_a_frames: vehicle ids too large to key with frames")
+        key = vehicle * self.span + (frame - self.lo)
+        if np.all(key[1:] > key[:-1]):  # NGSIM files come sorted by (vehicle, frame)
+            self.order = None
+            self.sorted = key
+        else:
+            self.order = np.argsort(key, kind="stable")
+            self.sorted = key[self.order]
+            if np.any(self.sorted[1:] == self.sorted[:-1]):
+                raise ValueError("car_a_frames: frames has repeated (vehicle, frame) rows; "
+                                 "drop them first (ngsim.read_frames does)")
+
+    def find(self, vehicle: np.ndarray, frame: np.ndarray) -> np.ndarray:
+        """Row of each pair, -1 where there is none."""
+        f = frame - self.lo
+        q = vehicle * self.span + f
+        inside = (f >= 0) & (f < self.span)
+        pos = np.minimum(np.searchsorted(self.sorted, q), self.sorted.size - 1)
+        hit = inside & (self.sorted[pos] == q)
+        rows = pos if self.order is None else self.order[pos]
+        return np.where(hit, rows, -1)
 
 
 def segment(vehicle: np.ndarray, frame: np.ndarray) -> np.ndarray:
@@ -82,13 +100,12 @@ def car_a_frames(frames: pd.DataFrame, *, lane: int = 6, default_length: float =
     own = np.flatnonzero(frames["lane"].to_numpy() == lane)
     if own.size == 0:
         return _empty(), dropped
-    index, span, lo = _row_index(vehicle_all, frame_all)
+    finder = _RowFinder(vehicle_all, frame_all)
 
     pre = frames["preceding"].to_numpy(np.int64)[own]
-    fr = frame_all[own]
     has_pre = pre != 0
     leader = np.full(own.size, -1, dtype=np.int64)
-    leader[has_pre] = index.get_indexer(pre[has_pre] * span + (fr[has_pre] - lo))
+    leader[has_pre] = finder.find(pre[has_pre], frame_all[own][has_pre])
     found = leader >= 0
     dropped["no_leader"] = int((~has_pre).sum())
     dropped["leader_missing_in_frame"] = int((has_pre & ~found).sum())
@@ -100,7 +117,7 @@ def car_a_frames(frames: pd.DataFrame, *, lane: int = 6, default_length: float =
     lead_len = col["length"][lead]
     lead_len = np.where(lead_len > 0, lead_len, default_length)  # 0 or NaN -> default
     headway = col["space_headway"][own]
-    no_headway = (headway == 0) | np.isnan(headway)
+    no_headway = (headway == 0) | np.isnan(headway)  # missing or 0
     headway = np.where(no_headway, col["local_y"][lead] - y, headway)
     gap = headway - lead_len
     vel = col["vel"][own]
@@ -110,10 +127,14 @@ def car_a_frames(frames: pd.DataFrame, *, lane: int = 6, default_length: float =
         np.isfinite(vel)
     dropped["missing_value"] = int((~ok).sum())
 
-    out = pd.DataFrame({
-        "vehicle": vehicle_all[own][ok], "frame": frame_all[own][ok], "y": y[ok], "vel": vel[ok],
-        "gap": gap[ok], "relvel": relvel[ok], "accel": accel[ok]})
-    order = np.lexsort((out["frame"].to_numpy(), out["vehicle"].to_numpy()))
-    out = out.take(order).reset_index(drop=True)
-    out.insert(1, "trajectory", segment(out["vehicle"].to_numpy(), out["frame"].to_numpy()))
-    return out[list(OUTPUT_COLUMNS)], dropped
+    vehicle, frame = vehicle_all[own], frame_all[own]
+    keep = np.flatnonzero(ok)
+    same = vehicle[keep[1:]] == vehicle[keep[:-1]]
+    if not np.all((vehicle[keep[1:]] > vehicle[keep[:-1]]) | (same & (frame[keep[1:]] >
+                                                                    frame[keep[:-1]]))):
+        keep = keep[np.lexsort((frame[keep], vehicle[keep]))]
+    vehicle, frame = vehicle[keep], frame[keep]
+    out = pd.DataFrame({"vehicle": vehicle, "trajectory": segment(vehicle, frame), "frame": frame,
+                        "y": y[keep], "vel": vel[keep], "gap": gap[keep], "relvel": relvel[keep],
+                        "accel": accel[keep]}, copy=False)
+    return out, dropped

@@ -150,7 +150,7 @@ def log_c_free_policy(Q: np.ndarray, R: np.ndarray, gamma: float) -> np.ndarray:
 
 
 def loglik_of_policy(log_pi: np.ndarray, N: np.ndarray, n_traj: np.ndarray | float,
-                     divide: bool = True) -> np.ndarray:
+                     divide: bool = True) -> np.ndarray | float:
     """sum_{s,a} N[s,a] log pi(a|s) over the last two axes, over n_traj when ``divide``.
 
     ``log_pi`` (..., S, A) and ``N`` (..., S, A) broadcast; ``n_traj`` broadcasts against the
@@ -164,11 +164,11 @@ def loglik_of_policy(log_pi: np.ndarray, N: np.ndarray, n_traj: np.ndarray | flo
     if divide:
         n = np.asarray(n_traj, dtype=np.float64)
         ll = np.where(n > 0, ll / np.where(n > 0, n, 1.0), 0.0)
-    return ll
+    return float(ll) if np.ndim(ll) == 0 else ll
 
 
 def task_loglik(Q: np.ndarray, c: float | np.ndarray, N: np.ndarray, n_traj: np.ndarray | float,
-                divide: bool = True) -> np.ndarray:
+                divide: bool = True) -> np.ndarray | float:
     """Per-task log-likelihood of Fig 4.5: ``sum N_m log softmax(c_m Q_m)``, / n_traj_m by default.
 
     Shapes broadcast: e.g. Q (K, M, S, A), c (K, M), N (M, S, A), n_traj (M,) -> (K, M);

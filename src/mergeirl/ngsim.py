@@ -94,41 +94,60 @@ class ReadStats:
 
 
 # --------------------------------------------------------------------------------------------
-# whitespace -> single spaces (native files), so that pyarrow's fast CSV parser can split them
+# whitespace-separated text -> the wanted fields, single-space separated, for pyarrow's parser
 # --------------------------------------------------------------------------------------------
 @numba.njit(cache=True, nogil=True)
-def _squeeze(src: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover - compiled
-    """Copy ``src`` to ``out`` with every run of blanks between fields turned into one space
-    and blanks at line starts and ends removed; returns the length written."""
+def _squeeze(src: np.ndarray, out: np.ndarray, keep: np.ndarray
+             ) -> tuple[int, int]:  # pragma: no cover - compiled
+    """Copy the fields ``keep[i]`` of every line of ``src`` to ``out``, one space apart.
+
+    Fields are separated by runs of blanks (space, tab, CR, VT, FF); blank lines are left
+    out.  Returns (bytes written, 0-based index of the first line whose field count is not
+    ``keep.size``, or -1).
+    """
+    n_fields = keep.size
     n = 0
-    pending = False  # a blank seen since the last field byte on this line
-    start = True  # no field byte yet on this line
+    line = 0
+    field = 0  # fields started on this line
+    in_field = False
+    wrote = False  # a kept field already written on this line
     for i in range(src.size):
         c = src[i]
         if c == 32 or c == 9 or c == 13 or c == 11 or c == 12:
-            if not start:
-                pending = True
+            in_field = False
         elif c == 10:
-            out[n] = 10
-            n += 1
-            pending = False
-            start = True
-        else:
-            if pending:
-                out[n] = 32
+            if field != 0:
+                if field != n_fields:
+                    return n, line
+                out[n] = 10
                 n += 1
-                pending = False
-            out[n] = c
-            n += 1
-            start = False
-    return n
+            line += 1
+            field = 0
+            in_field = False
+            wrote = False
+        else:
+            if not in_field:
+                in_field = True
+                field += 1
+                if field <= n_fields and keep[field - 1]:
+                    if wrote:
+                        out[n] = 32
+                        n += 1
+                    wrote = True
+            if field <= n_fields and keep[field - 1]:
+                out[n] = c
+                n += 1
+    if field != 0 and field != n_fields:
+        return n, line
+    return n, -1
 
 
-def _squeezed(block: bytes) -> pa.Buffer:
+def _squeezed(block: bytes, keep: np.ndarray) -> tuple[pa.Buffer, int]:
+    """(the kept fields of ``block`` as single-space separated text, first bad line or -1)."""
     src = np.frombuffer(block, dtype=np.uint8)
-    out = np.empty(src.size, dtype=np.uint8)
-    n = _squeeze(src, out)
-    return pa.py_buffer(out[:n])
+    out = np.empty(src.size + 1, dtype=np.uint8)
+    n, bad = _squeeze(src, out, keep)
+    return pa.py_buffer(out[:n]), bad
 
 
 # --------------------------------------------------------------------------------------------
@@ -152,6 +171,8 @@ def _first_line(path: Path, stream: IO[bytes]) -> tuple[bytes, int]:
             raise InputError(f"{path}: empty file (no data lines)")
         if len(line) >= _MAX_FIRST_LINE and not line.endswith(b"\n"):
             raise InputError(f"{path}: line {n}: longer than 1 MiB; not an NGSIM text file")
+        if n == 1 and line.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte-order mark
+            line = line[3:]
         if line.strip():
             return line, n
 
@@ -286,17 +307,25 @@ def _parse_block(lay: _Layout, block: bytes, line0: int, location: str
         types[lay.location_name] = pa.string()
         include.append(lay.location_name)
     if lay.delimiter:
-        buf, delim = pa.py_buffer(block), lay.delimiter
+        buf, delim, names = pa.py_buffer(block), lay.delimiter, lay.names
     else:
-        buf, delim = _squeezed(block), " "
+        # Only the wanted fields reach pyarrow: tokenizing is most of the parsing time.
+        keep = np.array([name in include for name in lay.names])
+        buf, bad = _squeezed(block, keep)
+        if bad >= 0:
+            raise _block_error(lay, block, line0, f"line {line0 + bad}: wrong number of fields")
+        delim, names = " ", [name for name in lay.names if name in include]
     convert = pacsv.ConvertOptions(column_types=types, include_columns=include,
                                    strings_can_be_null=False)
     if not lay.allow_missing:
         convert.null_values = []
+    if buf.size == 0:  # blank lines only
+        return {c: np.zeros(0, np.int64 if c in INT_COLUMNS else np.float64)
+                for c in lay.wanted}, 0, set()
     try:
         table = pacsv.read_csv(
             buf,
-            read_options=pacsv.ReadOptions(column_names=lay.names, block_size=1 << 22),
+            read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 22),
             parse_options=pacsv.ParseOptions(delimiter=delim, quote_char='"' if lay.delimiter
                                              else False, ignore_empty_lines=True),
             convert_options=convert)
@@ -495,23 +524,29 @@ def _duplicates(df: pd.DataFrame) -> tuple[np.ndarray, int]:
     the first row with that pair in some other column)."""
     v = df["vehicle"].to_numpy()
     f = df["frame"].to_numpy()
-    if v.size == 0:
+    n = v.size
+    if n == 0:
         return np.zeros(0, dtype=bool), 0
     lo, hi = int(f.min()), int(f.max())
     span = hi - lo + 1
     if int(np.abs(v).max()) < (2**62) // span:
-        codes, _ = pd.factorize(v * span + (f - lo))
+        key = v * span + (f - lo)
+        if np.all(key[1:] > key[:-1]):  # NGSIM files come sorted by (vehicle, frame)
+            return np.zeros(n, dtype=bool), 0
+        order = np.argsort(key, kind="stable")
+        same = np.concatenate([[False], key[order][1:] == key[order][:-1]])
     else:
-        codes, _ = pd.factorize(pd.MultiIndex.from_arrays([v, f]))
-    # factorize numbers pairs in order of first appearance, so a row is a first occurrence
-    # exactly when its code exceeds every earlier code.
-    earlier = np.concatenate([[-1], np.maximum.accumulate(codes)[:-1]])
-    first = np.flatnonzero(codes > earlier)
-    first_of = first[codes]
-    dup = codes <= earlier
-    if not dup.any():
+        order = np.lexsort((f, v))
+        vs, fs = v[order], f[order]
+        same = np.concatenate([[False], (vs[1:] == vs[:-1]) & (fs[1:] == fs[:-1])])
+    # A stable sort keeps repeated pairs in file order: the first of each run is kept.
+    dup = np.zeros(n, dtype=bool)
+    dup[order[same]] = True
+    if not same.any():
         return dup, 0
-    rows, kept = np.flatnonzero(dup), first_of[dup]
+    starts = np.flatnonzero(~same)
+    first = order[starts[np.cumsum(~same) - 1]]
+    rows, kept = order[same], first[same]
     differs = np.zeros(rows.size, dtype=bool)
     for c in df.columns:
         a = df[c].to_numpy()

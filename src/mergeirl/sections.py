@@ -36,12 +36,22 @@ Atoms with no data are left out of a spread's average over atoms (no evidence ei
 a cluster with no data has spread 0.
 
 Noise, measured (``benchmarks/bench_sections.py``): a 2.5 ft atom holds a few frames per
-state, and the Hellinger distance of a one- or two-count empirical distribution from the
-truth is 0.3-0.8, so the spread of a *homogeneous* cluster is not near 0 but about 0.3
-(``drop``) on thesis-size simulated data -- above epsilon, so split always runs down to
-single atoms, and close to delta.  Differences between tasks add only 0.05-0.15 on top, so
-whether the thesis's thresholds separate the tasks depends on how many frames an atom
-holds; :func:`segment` has no such threshold.
+state, and the mean Hellinger distance of an n-draw empirical action distribution from the
+true one is 0.53 for n = 1, 0.37 for 5, 0.31 for 10 and 0.15 for 50 (the simulator's
+pre-merge policy).  So the spread of a cluster with *one* policy is far from 0: about
+0.30 (``drop``) on thesis-size single-policy simulated data and 0.39 on the tests' direct
+generator, whose atoms spread their frames over twice as many states -- above epsilon, so
+split always runs down to single atoms, and near delta.  Split-merge separates tasks only
+in the window where one task's noise spread is below delta and a union across a task
+bound is above it.  On the simulator (10 seeds for each of two bound sets) the pre- and
+post-merge tasks sit at 0.29-0.32 and the merge task at 0.32-0.33, around delta: the
+merge task stayed whole (three sections, bounds within 25 ft) in 8 of the 9 runs where its
+spread was at most 0.324 and in none of the 11 where it was larger, breaking into pieces
+longer than the adjustment rule removes; every true bound was found in all 20 runs, since
+unions across a bound have spreads of 0.38 and more (whole road 0.44-0.46).  It is the
+noise that lifts those unions over delta: without noise, two sections whose policies are
+at Eq 3.1 distance d give a union spread of about d / 2, and the simulator's neighbouring
+policies are only 0.23 and 0.37 apart.  :func:`segment` has no such threshold.
 """
 
 from __future__ import annotations
@@ -282,7 +292,9 @@ def split_merge(counts: np.ndarray, *, epsilon: float = EPSILON, delta: float = 
 
     Returns the raw clusters as atom index ranges ``[(lo, hi), ...]`` tiling ``0..n_atoms``
     (the analogue of Table 3.1).  When ``trace`` is a list, one dict per round is appended:
-    ``{"round", "n_after_split", "cuts_after_split", "after_merge", "stop"}`` (atom indices).
+    ``{"round", "n_after_split", "cuts_after_split", "cuts_after_merge", "stop"}``, cuts
+    being the first atoms of the second and later clusters; ``stop`` is None until the last
+    round, then "converged", "cycle" or "max_rounds".
     """
     _check_unseen(unseen)
     if not (epsilon > 0 and math.isfinite(epsilon)):
@@ -307,7 +319,7 @@ def split_merge(counts: np.ndarray, *, epsilon: float = EPSILON, delta: float = 
         if trace is not None:
             trace.append({"round": r, "n_after_split": len(split),
                           "cuts_after_split": [lo for lo, _ in split[1:]],
-                          "after_merge": [list(c) for c in merged], "stop": stop})
+                          "cuts_after_merge": [lo for lo, _ in merged[1:]], "stop": stop})
         clusters = merged
         seen.add(tuple(clusters))
         if stop:
@@ -741,15 +753,18 @@ def road_profile(y: Any, vel: Any, accel: Any, *, road: tuple[float, float] = RO
 
 def _check_options(method: str, epsilon: float, delta: float, max_sections: int,
                    criterion: str, n_folds: int, alpha: float, min_length_ft: float,
-                   min_support: int | None, unseen: str, into: str, bin_ft: float) -> None:
+                   min_support: int | None, unseen: str, into: str, bin_ft: float,
+                   segment_min_length_ft: float) -> None:
     if method not in METHODS:
         raise InputError(f"--method: must be one of {list(METHODS)}, got {method!r}")
     for name, v in (("--epsilon", epsilon), ("--delta", delta), ("alpha", alpha),
                     ("bin_ft", bin_ft)):
         if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
             raise InputError(f"{name}: must be a positive number, got {v}")
-    if not (math.isfinite(min_length_ft) and min_length_ft >= 0):
-        raise InputError(f"--min-length: must be a non-negative number, got {min_length_ft}")
+    for name, v in (("--min-length", min_length_ft),
+                    ("--segment-min-length", segment_min_length_ft)):
+        if not (math.isfinite(v) and v >= 0):
+            raise InputError(f"{name}: must be a non-negative number, got {v}")
     if min_support is not None and min_support < 0:
         raise InputError(f"--min-support: must be non-negative, got {min_support}")
     if max_sections < 1:
@@ -773,7 +788,8 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
                  min_length_ft: float = MIN_LENGTH_FT, min_support: int | None = None,
                  max_sections: int = 8, criterion: str = "heldout", n_folds: int = 5,
                  alpha: float = 0.5, unseen: str = "drop", into: str = "closest",
-                 max_rounds: int = 50, bin_ft: float = 10.0, seed: int = 0,
+                 max_rounds: int = 50, segment_min_length_ft: float = 0.0,
+                 bin_ft: float = 10.0, seed: int = 0,
                  progress: bool = False) -> dict[str, Any]:
     """Find the task sections of a run folder and write ``sections.json`` (atomically).
 
@@ -781,7 +797,8 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     space of ``mdp.json``.  ``method="splitmerge"``: :func:`split_merge` then :func:`adjust`
     (``raw_bounds`` = Table 3.1 analogue, ``bounds`` = Table 3.2 analogue).
     ``method="segment"``: :func:`segment` with folds of whole vehicles (seeded); ``bounds``
-    = ``raw_bounds`` = the best K, and ``bounds_by_k`` holds the best bounds for every K.
+    = ``raw_bounds`` = the best K, and ``bounds_by_k`` holds the best bounds for every K;
+    ``segment_min_length_ft`` (default 0: none) is the shortest section it may use.
     Returns the dict written: ``method``, ``bounds``, ``raw_bounds`` (ft, tiling ``road``),
     ``support``/``raw_support`` (state-action pairs per section), ``scores``,
     ``road_profile`` (Fig 3.4 data), ``config`` and, for ``segment``, ``bounds_by_k`` and
@@ -793,7 +810,7 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     from mergeirl.runfolder import SECTIONS_JSON, TRAJECTORIES, load_mdp, load_trajectories
 
     _check_options(method, epsilon, delta, max_sections, criterion, n_folds, alpha,
-                   min_length_ft, min_support, unseen, into, bin_ft)
+                   min_length_ft, min_support, unseen, into, bin_ft, segment_min_length_ft)
     n_atoms_of(road, atom)
     run = Path(run)
     traj = load_trajectories(run)
@@ -812,7 +829,7 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
                                      min_support=min_support, max_sections=max_sections,
                                      criterion=criterion, n_folds=n_folds, alpha=alpha,
                                      unseen=unseen, into=into, max_rounds=max_rounds,
-                                     seed=seed)
+                                     segment_min_length_ft=segment_min_length_ft, seed=seed)
         bar.update()
         prof = road_profile(y, traj["vel"].to_numpy(np.float64),
                             traj["accel"].to_numpy(np.float64), road=road, bin_ft=bin_ft)
@@ -828,7 +845,8 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
 def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsilon: float,
                    delta: float, atom: float, road: tuple[float, float], min_length_ft: float,
                    min_support: int | None, max_sections: int, criterion: str, n_folds: int,
-                   alpha: float, unseen: str, into: str, max_rounds: int, seed: int
+                   alpha: float, unseen: str, into: str, max_rounds: int,
+                   segment_min_length_ft: float, seed: int
                    ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The method-specific part of :func:`sections_run`: (result dict, config dict)."""
     S, A = counts.shape[1:]
@@ -850,7 +868,7 @@ def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsil
                      into=into, unseen=unseen)
         rounds = [{"round": t["round"], "n_after_split": t["n_after_split"],
                    "cuts_after_split": [road[0] + i * atom for i in t["cuts_after_split"]],
-                   "after_merge": atoms_to_ft(t["after_merge"], road=road, atom=atom),
+                   "cuts_after_merge": [road[0] + i * atom for i in t["cuts_after_merge"]],
                    "stop": t["stop"]} for t in trace]
         out.update(bounds=atoms_to_ft(adj, road=road, atom=atom),
                    raw_bounds=atoms_to_ft(raw, road=road, atom=atom),
@@ -865,14 +883,18 @@ def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsil
     else:
         folds = fold_counts(y, state, action, traj["vehicle"].to_numpy(), S, A,
                             n_folds=n_folds, seed=seed, road=road, atom=atom)
+        min_atoms = max(1, math.ceil(segment_min_length_ft / atom - 1e-9))
         seg = segment(counts, max_sections=max_sections, criterion=criterion, folds=folds,
-                      alpha=alpha, seed=seed, road=road, atom=atom)
+                      alpha=alpha, min_atoms=min_atoms, seed=seed, road=road, atom=atom)
         out.update(bounds=seg.bounds, raw_bounds=seg.bounds, support=_support(counts, seg.cuts),
                    raw_support=_support(counts, seg.cuts),
                    scores={str(k): v for k, v in seg.scores.items()},
                    bounds_by_k={str(k): v for k, v in seg.bounds_by_k.items()},
                    loglik_by_k={str(k): v for k, v in seg.loglik.items()})
-        config.update(criterion=criterion, max_sections=max_sections, n_folds=n_folds,
-                      folds="whole vehicles, shuffled with seed, dealt round-robin",
-                      alpha=alpha, k=seg.k)
+        heldout = criterion == "heldout"
+        config.update(criterion=criterion, max_sections=max_sections,
+                      n_folds=n_folds if heldout else None,
+                      folds="whole vehicles, shuffled with seed, dealt round-robin" if heldout else None,
+                      alpha=alpha, min_length_ft=min_atoms * atom if min_atoms > 1 else 0.0,
+                      k=seg.k)
     return out, config

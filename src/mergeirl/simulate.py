@@ -1,36 +1,42 @@
 """Synthetic NGSIM-format traffic with known per-section rewards and policies (ground truth).
 
-The road is lane 6 of an I-80-like freeway with an on-ramp lane 7.  Frames are 0.1 s apart.
+The road is lane 6 of an I-80-like freeway with an on-ramp, lane 7.  Frames are 0.1 s apart;
+cars are recorded while y < 1600 ft and simulated (unrecorded) on to 2400 ft.
 
-* Lane-6 ("mainline") cars enter at y = 0 ft behind the previous car with a random gap
-  and a speed near that car's; an occasional platoon head enters at its own desired speed
-  with a longer gap, so relvel covers several bins.  Cars are recorded until y = 1600 ft.
-* Every lane-6 car that has a leader in the same frame is car A: it draws its action from
-  the true policy of the section holding its position, ``a ~ pi_m(. | s)`` with s the
-  discrete state of (gap, relvel), and its acceleration uniformly within that action's
-  interval (on the 0.001 ft/s^2 grid the file is written with).  Positions outside the
-  sections use the nearest section's policy.  The front car, whose leader has left the
-  road, follows a smoothly varying desired speed (25-55 ft/s) instead.
-* Lane-7 ramp cars enter at y = 0 in lane 7, follow the lane-6 speed and merge into lane 6
-  at a position drawn in [480, 900] ft into a gap of at least 8 ft front and back (forced
-  at 900 ft), becoming the new leader of the lane-6 car behind them, whose gap drops and
-  relvel jumps (thesis Ch. 2: car A gets new leaders in the merge zone).  After merging
-  they are lane-6 cars and follow the same policies.
+* Lane-6 ("mainline") cars enter at y = 0 ft once the previous car is a random gap ahead,
+  at the mean speed of the stream near the entry (pulled a little toward the desired speed).
+  A share of them are platoon heads: they wait for a gap of more than FREE_GAP = 250 ft and
+  enter at the desired speed.
+* Car A: every lane-6 car with a leader within FREE_GAP draws its action from the true
+  policy of the section holding its position, ``a ~ pi_m(. | s)`` with s the discrete
+  state of (gap, relvel), and its acceleration uniformly within that action's interval (on
+  the 0.001 ft/s^2 grid the file is written with).  Positions outside the sections use the
+  nearest section's policy.
+* Free cars: a lane-6 car with no leader within FREE_GAP (a platoon head; written with
+  Preceding 0) and the unrecorded cars beyond 1600 ft drive by the Intelligent Driver Model
+  toward a smoothly varying desired speed (25-55 ft/s, knots 120 s apart, plus a personal
+  offset).  They anchor the stream's speed: a driver that sees only gap and relvel cannot,
+  and long chains of such drivers are string-unstable.
+* Lane-7 ramp cars enter at y = 0 in lane 7, drive by IDM toward the speed of the lane-6
+  car beside them and, from a point drawn in [480, 880] ft, merge into lane 6 as soon as the
+  gap there is at least 8 ft ahead and behind (waiting at the ramp's end, 905 ft, if
+  need be).  The lane-6 car behind a merging car gets it as its new leader, so its gap drops
+  and its relvel jumps, as on I-80.  After merging ramp cars are lane-6 cars.
 
-True model (DESIGN.md, Ch. 4): section m has a reward ``R_m[s, :]`` on the simplex, a
-softmax over actions of ``-(action centre - a*_m(s))^2 / sigma^2`` with the desired
-acceleration ``a*_m(s) = k_gap (gap - g*_m) - k_relvel relvel + bias_m`` at the cell centre;
-``Q_m`` is the optimal Q of (T, R_m, gamma = 0.99) with T the sampled transition model from
-uniform-in-cell starts (Fig 2.5), and ``pi_m = softmax(c_m Q_m)`` (Eq 4.x).  The sections'
-styles are pre-merge following (g* = 60 ft), a courteous merge section that opens gaps
-(g* = 95 ft, braking bias) and a post-merge section that closes up (g* = 40 ft,
-accelerating bias); other section counts interpolate these along the road.
+True model (DESIGN.md "Model", thesis Ch. 4): section m has a reward ``R_m[s, :]`` on the
+simplex built from a car-following preference (:func:`desired_accel`, :func:`true_reward`),
+a rationality ``c_m``, ``Q_m`` the optimal Q of (T, R_m, gamma = 0.99) with T the sampled
+transition model from uniform-in-cell starts (Fig 2.5), and ``pi_m = softmax(c_m Q_m)``.
+The default sections' styles are pre-merge normal following (g* = 60 ft), a courteous merge
+section that opens gaps and brakes readily (g* = 90 ft) and a post-merge section that closes
+up and accelerates readily (g* = 40 ft); other section counts interpolate these by section
+index.
 
-Exactness: every position, speed and acceleration is kept rounded to the 3 decimals the
-file holds, and the state a car acts on is computed from exactly the numbers an extractor
-reads back: ``gap = Space_Headway - leader's v_Length`` with
-``Space_Headway = round(leader y - own y, 3)``, ``relvel = own v_Vel - leader's v_Vel``,
-``action = action_of(v_Acc)``.
+Exactness: every position, speed and acceleration is kept on the 0.001 grid the file holds
+(the double nearest to k/1000), and the state a car acts on is computed from exactly the
+numbers an extractor reads back: ``gap = Space_Headway - leader's v_Length`` with
+``Space_Headway = round(leader y - own y, 3)``, ``relvel = own v_Vel - leader's v_Vel``;
+``action_of(v_Acc)`` is the action drawn.
 """
 
 from __future__ import annotations
@@ -42,14 +48,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
 from mergeirl import solve
-from mergeirl.dynamics import DEFAULT_SAMPLES, kinematic_step, transition_model
+from mergeirl.dynamics import DEFAULT_SAMPLES, kinematic_step_scalar, transition_model
 from mergeirl.errors import InputError
-from mergeirl.io import write_json, write_parquet, write_text
+from mergeirl.io import write_bytes, write_json, write_parquet
 from mergeirl.mdp import DT, GAMMA
 from mergeirl.statespace import StateSpace, thesis
 
@@ -70,23 +77,25 @@ LANE_WIDTH = 12.0  # ft; lane k's centre is at Local_X = 12 (k - 0.5)
 ROAD_END = 1600.0  # ft; cars are recorded while y < ROAD_END
 SIM_END = 2400.0  # ft; cars are simulated (unrecorded beyond ROAD_END) until here
 MERGE_ZONE = (480.0, 900.0)  # ft; thesis Fig 2.3: merging is legal from about 481 ft
-MIN_MERGE_GAP = 8.0  # ft, front and back
+MERGE_POINT_MAX = 880.0  # ft; merge points are drawn in [MERGE_ZONE[0], MERGE_POINT_MAX]
 RAMP_END = 905.0  # ft; the ramp lane ends here (ramp cars stop short of it, by IDM's s0)
+MIN_MERGE_GAP = 8.0  # ft, ahead and behind, for a merge
+RAMP_ROOM = 30.0  # ft a ramp car needs behind the previous one to enter lane 7
 RAMP_SHARE = 0.2  # share of the lane-6 vehicles that come from the ramp
-HEAD_SHARE = 0.08
+HEAD_SHARE = 0.15  # share of mainline cars entering as platoon heads
+FREE_GAP = 250.0  # ft; a lane-6 car with no leader within this gap is free (a platoon head)
 KNOT_SPACING = 120.0  # s between the desired speed's knots
 ENTRY_WINDOW = 300.0  # ft; entering cars take the mean speed of the lane-6 cars below this
-ENTRY_PULL = 0.15  # weight of the desired speed in an entering car's speed  # share of mainline cars entering as platoon heads
+ENTRY_PULL = 0.15  # weight of the desired speed in an entering car's speed
+ENTRY_SPEED = (5.0, 65.0)  # ft/s, clip of a mainline car's entry speed
 FRAME0 = 1
 GLOBAL_TIME0 = 1113433135300  # ms; I-80 4:00 pm data start, for a plausible clock
 GLOBAL_ORIGIN = (6042000.0, 2133000.0)  # ft, state-plane-like offsets
 GLOBAL_ANGLE = 0.35  # rad, road direction in the global frame
+IDM = (3.0, 5.0, 10.0, 1.2)  # max accel (ft/s^2), comfortable braking (ft/s^2), s0 (ft), T (s)
 
-# true reward (module docstring): a*_m(s) = K_RELVEL (v*_m(gap) - relvel), with the desired
-# closing speed v*_m(gap) = clip((gap - g*_m) / tau_m, -V_OPEN, V_CLOSE)
-K_BRAKE = 1.0  # 1/s, response to closing faster than desired
-K_ACCEL = 1.0  # 1/s, response to falling behind
-GAP_DEADBAND = 0.0  # ft around g* where the desired closing speed is zero
+# true reward: a*(s) = k (v*(gap) - relvel) + safety brake, see desired_accel
+GAP_DEADBAND = 25.0  # ft around g* where the desired closing speed is zero
 V_OPEN = 8.0  # ft/s, fastest desired opening speed
 V_CLOSE = 15.0  # ft/s, fastest desired closing speed
 SAFE_GAP = 30.0  # ft: below this gap the reward prefers braking
@@ -94,23 +103,33 @@ SAFE_BRAKE = 10.0  # ft/s^2 of extra braking at gap 0
 SAFE_OPENING = 0.3  # share of the safety brake while the gap is opening (relvel < 0)
 SIGMA = 3.5  # ft/s^2, width of the reward's preference around a*
 R_MAX = 0.35  # the largest reward of every state (rows on the simplex)
-VI_EPS = 1e-6  # value iteration stopping eps (thesis uses 0.1; finer so Q is near exact)
+VI_EPS = 1e-6  # value iteration stopping eps when no exact solver is there (thesis: 0.1)
+
+CHUNK_FRAMES = 4000  # frames per compiled call (bounds the output buffers)
 
 
 @dataclass(frozen=True)
 class TaskStyle:
-    """A section's driving style: desired gap g* (ft), closing time tau (s), rationality c."""
+    """A section's driving style (see :func:`desired_accel`).
+
+    ``gap_target`` g* (ft) and ``tau`` (s) set the desired closing speed at a gap;
+    ``k_brake``/``k_accel`` (1/s) how hard the driver corrects a closing speed above or
+    below it; ``c`` is the rationality of the softmax policy.
+    """
 
     name: str
     gap_target: float
     tau: float
+    k_brake: float
+    k_accel: float
     c: float
 
 
-PRE_MERGE = TaskStyle("pre-merge following", 60.0, 12.0, 15.0)
-MERGE = TaskStyle("merge: courteous, opens gaps", 80.0, 12.0, 12.0)
-POST_MERGE = TaskStyle("post-merge: closes up", 45.0, 12.0, 18.0)
-SINGLE = TaskStyle("single policy", 60.0, 12.0, 15.0)
+PRE_MERGE = TaskStyle("pre-merge: normal following", 60.0, 12.0, 0.8, 0.5, 12.0)
+MERGE = TaskStyle("merge: courteous, opens gaps and brakes readily", 90.0, 12.0, 1.2, 0.3, 10.0)
+POST_MERGE = TaskStyle("post-merge: closes up and accelerates readily", 40.0, 10.0, 0.5, 0.9, 14.0)
+SINGLE = PRE_MERGE
+STYLE_FIELDS = ("gap_target", "tau", "k_brake", "k_accel", "c")
 
 
 @dataclass(frozen=True)
@@ -167,22 +186,27 @@ def section_styles(n_sections: int) -> list[TaskStyle]:
         w = t - i
         a, b = anchors[i], anchors[i + 1]
         name = a.name if w == 0 else (b.name if w == 1 else f"{1 - w:.2f} {a.name} + {w:.2f} {b.name}")
-        out.append(TaskStyle(name, (1 - w) * a.gap_target + w * b.gap_target,
-                             (1 - w) * a.tau + w * b.tau, (1 - w) * a.c + w * b.c))
+        out.append(TaskStyle(name, *((1 - w) * getattr(a, f) + w * getattr(b, f)
+                                     for f in STYLE_FIELDS)))
     return out
 
 
 def desired_accel(ss: StateSpace, style: TaskStyle) -> np.ndarray:
-    """a*(s) at each state's cell centre (ft/s^2): steer relvel toward a desired closing speed
-    that grows with the gap, ``K_RELVEL (clip((gap - g*) / tau, -V_OPEN, V_CLOSE) - relvel)``,
-    plus a safety brake ``-SAFE_BRAKE max(0, 1 - gap / SAFE_GAP)`` below SAFE_GAP (its full
-    strength when not opening, SAFE_OPENING of it when the gap is opening)."""
+    """Desired acceleration a*(s) (ft/s^2) at each state's cell centre.
+
+    The driver steers relvel toward a desired closing speed that grows with the gap,
+    ``v* = clip(dz(gap - g*) / tau, -V_OPEN, V_CLOSE)`` with ``dz`` a dead zone of
+    GAP_DEADBAND ft (no correction near g*), as ``a* = k (v* - relvel)`` with ``k = k_accel``
+    when falling behind and ``k_brake`` when closing too fast, plus a safety brake
+    ``-SAFE_BRAKE max(0, 1 - gap / SAFE_GAP)`` (a share SAFE_OPENING of it when relvel < 0).
+    Clipped to the outer action centres.
+    """
     gap_c, relvel_c = ss.state_center(np.arange(ss.n_states))
     off = gap_c - style.gap_target
     off = np.sign(off) * np.maximum(np.abs(off) - GAP_DEADBAND, 0.0)
     v_star = np.clip(off / style.tau, -V_OPEN, V_CLOSE)
     err = v_star - relvel_c  # > 0: the car is slower than it wants relative to its leader
-    a_star = np.where(err > 0, K_ACCEL, K_BRAKE) * err
+    a_star = np.where(err > 0, style.k_accel, style.k_brake) * err
     safety = SAFE_BRAKE * np.clip(1.0 - gap_c / SAFE_GAP, 0.0, None)
     a_star -= np.where(relvel_c >= 0, 1.0, SAFE_OPENING) * safety
     centres = ss.action_center(np.arange(ss.n_actions))
@@ -192,7 +216,7 @@ def desired_accel(ss: StateSpace, style: TaskStyle) -> np.ndarray:
 def true_reward(ss: StateSpace, style: TaskStyle) -> np.ndarray:
     """R[s, :] on the simplex: an affine map ``alpha_s p_s + beta_s`` of the preference
     ``p_s(a) = exp(-(action centre_a - a*(s))^2 / SIGMA^2)`` scaled so that every row sums to
-    1 and has the same maximum ``R_MAX``.
+    1 and has the same maximum ``R_MAX`` (lower where an action set cannot reach it).
 
     The shared maximum makes the optimal values flat (V* = R_MAX / (1 - gamma) in every
     state, whatever T), so Q* = R + const and the policy softmax(c Q*) is softmax(c R):
@@ -203,58 +227,304 @@ def true_reward(ss: StateSpace, style: TaskStyle) -> np.ndarray:
     p = np.exp(-((centres[None, :] - desired_accel(ss, style)[:, None]) ** 2) / SIGMA**2)
     top, total = p.max(axis=1), p.sum(axis=1)
     A = ss.n_actions
-    if np.any(R_MAX > top / total) or R_MAX <= 1.0 / A:
-        raise ValueError(f"true_reward: R_MAX={R_MAX} must lie in (1/A, {float(np.min(top / total)):.3f}]")
-    alpha = (A * R_MAX - 1.0) / (A * top - total)
-    beta = R_MAX - alpha * top
+    # beta >= 0 needs r_max <= top / total in every state (binds only for unusual action sets)
+    r_max = min(R_MAX, float(np.min(top / total)))
+    if r_max <= 1.0 / A:
+        raise ValueError(f"true_reward: no shared maximum above 1/A for {A} actions")
+    alpha = (A * r_max - 1.0) / (A * top - total)
+    beta = r_max - alpha * top
     R = alpha[:, None] * p + beta[:, None]
     return R / R.sum(axis=1, keepdims=True)  # exact sums; the change is at rounding level
 
 
 def true_model(ss: StateSpace, styles: Sequence[TaskStyle], *, seed: int = 0,
-               gamma: float = GAMMA) -> dict[str, np.ndarray]:
+               gamma: float = GAMMA) -> dict[str, Any]:
     """Rewards, c, Q and policies per section: ``pi_m = softmax(c_m Q*(T, R_m, gamma))``.
 
     T is :func:`transition_model` from uniform-in-cell starts (no observed points) with
-    ``seed``; Q is solved by value iteration with a fine tolerance (``VI_EPS``).
+    ``seed``.  Q* comes from ``solve.q_exact`` (exact policy iteration) where it exists, else
+    from ``solve.value_iteration`` with a fine tolerance (``VI_EPS``).
     """
     T = transition_model(ss, np.empty(0), np.empty(0), n_samples=DEFAULT_SAMPLES, seed=seed, dt=DT)
     rewards = np.stack([true_reward(ss, st) for st in styles])
     c = np.array([st.c for st in styles], dtype=np.float64)
-    Q = np.stack([solve.value_iteration(T, R, gamma, eps=VI_EPS)[1] for R in rewards])
+    q_exact = getattr(solve, "q_exact", None)
+    if q_exact is not None:
+        Q = np.stack([np.asarray(q_exact(T, R, gamma)) for R in rewards])
+        solver = "solve.q_exact"
+    else:
+        Q = np.stack([solve.value_iteration(T, R, gamma, eps=VI_EPS)[1] for R in rewards])
+        solver = f"solve.value_iteration(eps={VI_EPS})"
     policies = np.stack([solve.softmax_policy(Q[m], c[m]) for m in range(len(styles))])
-    return {"T": T, "rewards": rewards, "c": c, "Q": Q, "policies": policies}
+    return {"T": T, "rewards": rewards, "c": c, "Q": Q, "policies": policies, "solver": solver}
 
 
 # ----------------------------------------------------------------------------------------
-# the traffic
+# the traffic (compiled; one call runs up to CHUNK_FRAMES frames)
+
+# layout of the float parameter vector handed to the kernel
+_P_NAMES = ("dt", "road_end", "sim_end", "free_gap", "ramp_end", "min_merge_gap", "ramp_room",
+            "entry_window", "entry_pull", "entry_vmin", "entry_vmax", "knot_spacing",
+            "lane_width", "idm_a", "idm_b", "idm_s0", "idm_T")
+# counters (int64 vector, kept between calls)
+(_C_FRAME, _C_NEXT_ID, _C_MAIN, _C_RAMP, _C_N6, _C_N7, _C_EXITED, _C_STOPPED, _C_MERGES,
+ _C_POOL, _C_DONE) = range(11)
+_ROW_COLS = 11  # vehicle, frame, local_x, local_y, vel, acc, lane, preceding, following, sh, th
 
 
-def _desired_speed_curve(rng: np.random.Generator, n_knots: int) -> np.ndarray:
-    """Desired speeds (ft/s) at knots KNOT_SPACING s apart, uniform in [25, 55]."""
-    return rng.uniform(25.0, 55.0, n_knots)
+@numba.njit(cache=True, nogil=True)
+def _round3(x: float) -> float:
+    """The double nearest to k/1000, k = rint(1000 x): what "%.3f" writes and a reader reads."""
+    return np.rint(x * 1000.0) / 1000.0
 
 
-def _desired_speed(knots: np.ndarray, t: float, spacing: float | None = None) -> float:
-    """Cosine interpolation between knots: smooth, slowly varying, within [25, 55]."""
-    x = t / (KNOT_SPACING if spacing is None else spacing)
+@numba.njit(cache=True, nogil=True)
+def _n_le(edges: np.ndarray, x: float) -> int:
+    """Number of (ascending) edges <= x: ``np.searchsorted(edges, x, side="right")``."""
+    k = 0
+    for e in edges:
+        if e <= x:
+            k += 1
+        else:
+            break
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def _desired_speed(knots: np.ndarray, t: float, spacing: float) -> float:
+    """Cosine interpolation between knots ``spacing`` s apart: smooth and slowly varying."""
+    x = t / spacing
     i = min(int(x), knots.size - 2)
     w = min(max(x - i, 0.0), 1.0)
     w = 0.5 - 0.5 * math.cos(math.pi * w)
-    return float((1 - w) * knots[i] + w * knots[i + 1])
+    return (1.0 - w) * knots[i] + w * knots[i + 1]
 
 
-def _idm(v: np.ndarray, gap: np.ndarray, dv: np.ndarray, v0: float) -> np.ndarray:
-    """Intelligent Driver Model acceleration (ft/s^2), rounded to 3 decimals.
+@numba.njit(cache=True, nogil=True)
+def _idm(v: float, gap: float, dv: float, v0: float, p: np.ndarray) -> float:
+    """Intelligent Driver Model acceleration (ft/s^2) on the 0.001 grid; ``gap`` may be inf."""
+    a_max, b, s0, headway = p[13], p[14], p[15], p[16]
+    s_star = s0 + max(v * headway + v * dv / (2.0 * math.sqrt(a_max * b)), 0.0)
+    interaction = 0.0 if gap == np.inf else (s_star / max(gap, 1.0)) ** 2
+    a = a_max * (1.0 - (v / max(v0, 1.0)) ** 4 - interaction)
+    return _round3(min(max(a, -11.2), a_max))
 
-    Drives the unrecorded cars downstream of ROAD_END (and a car with no leader at all),
-    so the stream's speed is anchored to the desired speed there.  ``gap`` may be inf.
-    """
-    a_max, b, s0, headway = 3.0, 5.0, 10.0, 1.2
-    s_star = s0 + np.maximum(v * headway + v * dv / (2.0 * math.sqrt(a_max * b)), 0.0)
-    gap = np.maximum(gap, 1.0)
-    a = a_max * (1.0 - (v / v0) ** 4 - (s_star / gap) ** 2)
-    return np.round(np.clip(a, -11.2, a_max), 3)
+
+@numba.njit(cache=True, nogil=True)
+def _run_frames(p, C, knots, y, v, length, x_off, v_off, lane, free, merge_y, merge_frame,
+                speed_off, ord6, ord7, entry_gap, is_head, entry_dv, head_dv, release,
+                ramp_merge_y, ramp_speed_off, ramp_dv, cdf, inner, lo_k, hi_k, gap_edges,
+                relvel_edges, pool, acc, rows, car_a, max_frames):  # type: ignore[no-untyped-def]
+    """Run frames until done, ``max_frames`` frames, or the uniforms in ``pool`` or the
+    output buffers could run short.  Returns (rows written, car-A rows written)."""
+    dt, road_end, sim_end, free_gap = p[0], p[1], p[2], p[3]
+    ramp_end, min_gap, ramp_room = p[4], p[5], p[6]
+    n_main, n_ramp = entry_gap.size, release.size
+    n_rel = relvel_edges.size + 1
+    n_act = lo_k.size
+    nr = 0
+    na = 0
+    for _ in range(max_frames):
+        n6, n7 = C[_C_N6], C[_C_N7]
+        if (C[_C_MAIN] == n_main and C[_C_RAMP] == n_ramp and n6 == 0 and n7 == 0):
+            C[_C_DONE] = 1
+            break
+        if C[_C_POOL] + 2 * (n6 + 2) > pool.size or nr + n6 + n7 + 2 > rows.shape[0]:
+            break
+        frame = C[_C_FRAME]
+        t = (frame - 1) * dt
+        v_des = _desired_speed(knots, t, p[11])
+
+        # entries ------------------------------------------------------------------------
+        k = C[_C_MAIN]
+        if k < n_main:
+            rear = ord6[n6 - 1] if n6 > 0 else -1
+            room = y[rear] - length[rear] if rear >= 0 else np.inf
+            if room >= entry_gap[k]:
+                if rear < 0 or is_head[k]:
+                    ve = v_des + head_dv[k]
+                else:
+                    # the stream's speed near the entry, pulled toward the desired speed:
+                    # copying the rear car, which is often still closing its entry gap,
+                    # would ratchet speeds up
+                    tot = 0.0
+                    cnt = 0
+                    for q in range(n6):
+                        if y[ord6[q]] < p[7]:
+                            tot += v[ord6[q]]
+                            cnt += 1
+                    v_stream = tot / cnt if cnt > 0 else v[rear]
+                    ve = (1.0 - p[8]) * v_stream + p[8] * v_des + entry_dv[k]
+                i = C[_C_NEXT_ID]
+                C[_C_NEXT_ID] += 1
+                y[i] = 0.0
+                v[i] = _round3(min(max(ve, p[9]), p[10]))
+                lane[i] = 6
+                ord6[n6] = i
+                n6 += 1
+                C[_C_MAIN] += 1
+        j = C[_C_RAMP]
+        if j < n_ramp and release[j] < C[_C_MAIN]:
+            rear = ord7[n7 - 1] if n7 > 0 else -1
+            room = y[rear] - length[rear] if rear >= 0 else np.inf
+            if room >= ramp_room:
+                v6 = v[ord6[n6 - 1]] if n6 > 0 else v_des
+                i = C[_C_NEXT_ID]
+                C[_C_NEXT_ID] += 1
+                y[i] = 0.0
+                v[i] = _round3(min(max(v6 - ramp_dv[j], 10.0), p[10]))
+                lane[i] = 7
+                merge_y[i] = ramp_merge_y[j]
+                speed_off[i] = ramp_speed_off[j]
+                ord7[n7] = i
+                n7 += 1
+                C[_C_RAMP] += 1
+
+        # lane 6: policy or IDM ----------------------------------------------------------
+        pu = C[_C_POOL]
+        for q in range(n6):
+            i = ord6[q]
+            if q == 0:
+                gap = np.inf
+                dv = 0.0
+            else:
+                ld = ord6[q - 1]
+                # exactly the numbers an extractor reads back from the file
+                gap = _round3(y[ld] - y[i]) - length[ld]
+                dv = v[i] - v[ld]
+            is_free = y[i] >= road_end or gap > free_gap
+            free[i] = is_free
+            if is_free:
+                acc[i] = _idm(v[i], gap, dv, v_des + v_off[i], p)
+                continue
+            s = _n_le(gap_edges, gap) * n_rel + (n_rel - 1 - _n_le(relvel_edges, dv))
+            m = _n_le(inner, y[i])
+            u = pool[pu]
+            a = 0
+            while a < n_act - 1 and cdf[m, s, a] <= u:
+                a += 1
+            span = hi_k[a] - lo_k[a]
+            acc[i] = (lo_k[a] + min(int(pool[pu + 1] * span), span - 1)) / 1000.0
+            pu += 2
+            if y[ord6[q - 1]] < road_end:  # the leader is in the file in this frame
+                car_a[na, 0] = i + 1
+                car_a[na, 1] = frame
+                car_a[na, 2] = y[i]
+                car_a[na, 3] = s
+                car_a[na, 4] = a
+                car_a[na, 5] = m
+                na += 1
+        C[_C_POOL] = pu
+
+        # lane 7: IDM toward the lane-6 speed beside, behind the ramp leader or its end ----
+        for q in range(n7):
+            i = ord7[q]
+            v_side = v[i]
+            for r in range(n6):  # the nearest lane-6 car level with or ahead of i
+                if y[ord6[r]] >= y[i]:
+                    v_side = v[ord6[r]]
+                else:
+                    break
+            gap = ramp_end - y[i]
+            dv = v[i]
+            if q > 0:
+                ld = ord7[q - 1]
+                g7 = y[ld] - length[ld] - y[i]
+                if g7 < gap:
+                    gap = g7
+                    dv = v[i] - v[ld]
+            acc[i] = _idm(v[i], gap, dv, max(v_side + speed_off[i], 5.0), p)
+
+        # record ---------------------------------------------------------------------------
+        for ln in (6, 7):
+            order = ord6 if ln == 6 else ord7
+            n = n6 if ln == 6 else n7
+            for q in range(n):
+                i = order[q]
+                if y[i] >= road_end:
+                    continue
+                prec = 0
+                sh = 0.0
+                if q > 0 and y[order[q - 1]] < road_end and not (ln == 6 and free[i]):
+                    prec = order[q - 1] + 1
+                    sh = _round3(y[order[q - 1]] - y[i])
+                foll = 0
+                if q + 1 < n and y[order[q + 1]] < road_end:
+                    foll = order[q + 1] + 1
+                th = 0.0
+                if prec > 0:
+                    th = _round3(sh / v[i]) if v[i] > 0 else 9999.99
+                x = p[12] * (ln - 0.5) + x_off[i]
+                if ln == 6 and merge_frame[i] >= 0:  # drifting from the lane line to the centre
+                    x += 0.5 * p[12] * min(max(1.0 - (frame - merge_frame[i]) / 30.0, 0.0), 1.0)
+                rows[nr, 0] = i + 1
+                rows[nr, 1] = frame
+                rows[nr, 2] = _round3(x)
+                rows[nr, 3] = y[i]
+                rows[nr, 4] = v[i]
+                rows[nr, 5] = acc[i]
+                rows[nr, 6] = ln
+                rows[nr, 7] = prec
+                rows[nr, 8] = foll
+                rows[nr, 9] = sh
+                rows[nr, 10] = th
+                nr += 1
+
+        # move (the motion model of mergeirl.dynamics) -------------------------------------
+        for ln in (6, 7):
+            order = ord6 if ln == 6 else ord7
+            n = n6 if ln == 6 else n7
+            for q in range(n):
+                i = order[q]
+                y1, v1 = kinematic_step_scalar(y[i], v[i], acc[i], dt)
+                if v1 < 0.0:  # cars do not reverse: stop within the frame
+                    C[_C_STOPPED] += 1
+                    y1 = y[i] + 0.5 * v[i] * dt
+                    v1 = 0.0
+                y[i] = _round3(y1)
+                v[i] = _round3(v1)
+
+        # merges into frame + 1: a ramp car past its merge point takes a gap beside it -----
+        q = 0
+        while q < n7:
+            i = ord7[q]
+            merged = False
+            if y[i] >= merge_y[i]:
+                kk = 0  # lane-6 cars 0..kk-1 are level with or ahead of i
+                while kk < n6 and y[ord6[kk]] >= y[i]:
+                    kk += 1
+                front = np.inf if kk == 0 else y[ord6[kk - 1]] - length[ord6[kk - 1]] - y[i]
+                back = np.inf if kk == n6 else y[i] - length[i] - y[ord6[kk]]
+                if front >= min_gap and back >= min_gap:
+                    for r in range(n6, kk, -1):
+                        ord6[r] = ord6[r - 1]
+                    ord6[kk] = i
+                    n6 += 1
+                    for r in range(q, n7 - 1):
+                        ord7[r] = ord7[r + 1]
+                    n7 -= 1
+                    lane[i] = 6
+                    merge_frame[i] = frame + 1
+                    C[_C_MERGES] += 1
+                    merged = True
+            if not merged:
+                q += 1
+
+        # exits ------------------------------------------------------------------------------
+        w = 0
+        for q in range(n6):
+            i = ord6[q]
+            if y[i] >= sim_end:
+                lane[i] = -1
+                C[_C_EXITED] += 1
+            else:
+                ord6[w] = i
+                w += 1
+        n6 = w
+        C[_C_N6] = n6
+        C[_C_N7] = n7
+        C[_C_FRAME] = frame + 1
+    return nr, na
 
 
 def _accel_grid(ss: StateSpace) -> tuple[np.ndarray, np.ndarray]:
@@ -271,338 +541,107 @@ def _accel_grid(ss: StateSpace) -> tuple[np.ndarray, np.ndarray]:
     return lo_k, hi_k
 
 
-class _Traffic:
-    """The vectorised per-frame simulation; lane orders change only on entries, merges, exits."""
-
-    def __init__(self, rng: np.random.Generator, ss: StateSpace, policies: np.ndarray,
-                 edges: np.ndarray, n_main: int, n_ramp: int) -> None:
-        self.rng, self.ss = rng, ss
-        self.cdf = np.cumsum(policies, axis=2)
-        self.inner = edges[1:-1]  # section m = searchsorted(inner, y): nearest section outside
-        self.lo_k, self.hi_k = _accel_grid(ss)
-        self.n_main, self.n_ramp = n_main, n_ramp
-        n = n_main + n_ramp
-        # per-vehicle state, indexed by vehicle id - 1 (ids given in order of entry)
-        self.y = np.zeros(n)
-        self.v = np.zeros(n)
-        self.length = np.zeros(n)
-        self.width = np.zeros(n)
-        self.x_off = np.zeros(n)
-        self.merge_y = np.full(n, np.inf)
-        self.merge_frame = np.full(n, -1, dtype=np.int64)
-        self.speed_off = np.zeros(n)
-        # mainline draws, by mainline index
-        self.entry_gap = 20.0 + rng.gamma(4.0, 10.0, n_main)
-        self.is_head = rng.random(n_main) < HEAD_SHARE
-        self.entry_gap[self.is_head] = rng.uniform(120.0, 250.0, int(self.is_head.sum()))
-        self.entry_dv = rng.normal(0.0, 1.5, n_main)
-        # ramp draws, by ramp index: released after mainline car number release[j] enters
-        self.release = np.sort(rng.integers(0, max(n_main, 1), n_ramp))
-        self.ramp_merge_y = rng.uniform(MERGE_ZONE[0], MERGE_ZONE[1] - 20.0, n_ramp)
-        self.ramp_speed_off = rng.uniform(-3.0, 1.0, n_ramp)
-        self.ramp_dv = rng.uniform(0.0, 6.0, n_ramp)
-        self.knots = _desired_speed_curve(rng, 4 + int(n_main * 3.0 / KNOT_SPACING) + 50)
-        self.order6 = np.empty(0, dtype=np.int64)  # lane-6 vehicle indices, front to back
-        self.order7 = np.empty(0, dtype=np.int64)
-        self.next_id = 0
-        self.main_entered = 0
-        self.ramp_entered = 0
-        self.exited = 0
-        self.rows: list[np.ndarray] = []
-        self.car_a: list[np.ndarray] = []
-        self.stats = {"stopped_frames": 0, "merges": 0}
-
-    # vehicles ----------------------------------------------------------------------------
-    def _new_vehicle(self, v: float) -> int:
-        i = self.next_id
-        self.next_id += 1
-        rng = self.rng
-        self.y[i] = 0.0
-        self.v[i] = round(v, 3)
-        self.length[i] = round(float(rng.uniform(14.0, 17.0)), 3)
-        self.width[i] = round(float(rng.uniform(5.8, 6.8)), 3)
-        self.x_off[i] = float(rng.normal(0.0, 0.4))
-        return i
-
-    def _enter(self, frame: int) -> None:
-        t = (frame - FRAME0) * DT
-        if self.main_entered < self.n_main:
-            k = self.main_entered
-            rear = self.order6[-1] if self.order6.size else -1
-            room = self.y[rear] - self.length[rear] if rear >= 0 else np.inf
-            if room >= self.entry_gap[k]:
-                v_des = _desired_speed(self.knots, t)
-                if rear < 0 or self.is_head[k]:
-                    v = v_des + float(self.rng.normal(0.0, 3.0))
-                else:
-                    # the speed of the stream near the entry, pulled a little toward the
-                    # desired speed: copying the rear car alone would ratchet speeds up,
-                    # as the rear car is usually still closing its entry gap
-                    near = self.order6[self.y[self.order6] < ENTRY_WINDOW]
-                    v_stream = float(self.v[near].mean()) if near.size else float(self.v[rear])
-                    v = (1 - ENTRY_PULL) * v_stream + ENTRY_PULL * v_des + self.entry_dv[k]
-                i = self._new_vehicle(float(np.clip(v, 5.0, 65.0)))
-                self.order6 = np.append(self.order6, i)
-                self.main_entered += 1
-        if self.ramp_entered < self.n_ramp and self.release[self.ramp_entered] < self.main_entered:
-            j = self.ramp_entered
-            rear = self.order7[-1] if self.order7.size else -1
-            room = self.y[rear] - self.length[rear] if rear >= 0 else np.inf
-            if room >= 30.0:
-                v6 = self.v[self.order6[-1]] if self.order6.size else _desired_speed(self.knots, t)
-                i = self._new_vehicle(float(np.clip(v6 - self.ramp_dv[j], 10.0, 65.0)))
-                self.merge_y[i] = self.ramp_merge_y[j]
-                self.speed_off[i] = self.ramp_speed_off[j]
-                self.order7 = np.append(self.order7, i)
-                self.ramp_entered += 1
-
-    # one frame ---------------------------------------------------------------------------
-    def _lane6_accel(self, frame: int) -> np.ndarray:
-        """Accelerations of the lane-6 cars (front to back) in frame ``frame``.
-
-        Cars beyond ROAD_END (not recorded) drive by IDM toward the desired speed, which
-        anchors the stream's speed downstream; every other car with a leader acts by the
-        true policy.  Car-A rows are kept for those whose leader is recorded too.
-        """
-        ids = self.order6
-        n = ids.size
-        acc = np.zeros(n)
-        if n == 0:
-            return acc
-        y, v = self.y[ids], self.v[ids]
-        lead_y = np.r_[np.inf, y[:-1]]
-        lead_v = np.r_[np.nan, v[:-1]]
-        lead_len = np.r_[0.0, self.length[ids[:-1]]]
-        buffer = y >= ROAD_END
-        buffer[0] = True  # the front car has no leader at all: it drives by IDM too
-        v_des = _desired_speed(self.knots, (frame - FRAME0) * DT)
-        acc[buffer] = _idm(v[buffer], lead_y[buffer] - lead_len[buffer] - y[buffer],
-                           np.nan_to_num(v[buffer] - lead_v[buffer]), v_des)
-        pol = np.nonzero(~buffer)[0]
-        if pol.size == 0:
-            return acc
-        me = ids[pol]
-        # exactly the numbers an extractor reads back from the file (module docstring)
-        space_headway = np.round(lead_y[pol] - y[pol], 3)
-        gap = space_headway - lead_len[pol]
-        relvel = v[pol] - lead_v[pol]
-        state = self.ss.state_of(gap, relvel)
-        section = np.searchsorted(self.inner, y[pol], side="right")
-        u = self.rng.random((2, pol.size))
-        cdf = self.cdf[section, state]
-        action = np.minimum((u[0][:, None] >= cdf).sum(axis=1), self.ss.n_actions - 1)
-        lo, hi = self.lo_k[action], self.hi_k[action]
-        acc[pol] = (lo + np.floor(u[1] * (hi - lo)).astype(np.int64)) / 1000.0
-        seen = lead_y[pol] < ROAD_END  # the leader is in the file in this frame
-        self.car_a.append(np.column_stack([me + 1, np.full(pol.size, frame), y[pol], state,
-                                           action, section])[seen].astype(np.float64))
-        return acc
-
-    def _lane7_accel(self) -> np.ndarray:
-        """Ramp cars: IDM toward the speed of the lane-6 car beside and ahead of them (plus
-        their own offset), behind their lane-7 leader, stopping before the ramp's end."""
-        ids = self.order7
-        if ids.size == 0:
-            return np.zeros(0)
-        y, v = self.y[ids], self.v[ids]
-        y6 = self.y[self.order6]
-        k = np.searchsorted(-y6, -y, side="right") - 1  # order6 runs front to back
-        v_side = np.where(k >= 0, self.v[self.order6[np.maximum(k, 0)]], v)
-        v0 = np.maximum(v_side + self.speed_off[ids], 5.0)
-        gap = np.full(ids.size, np.inf)
-        dv = np.zeros(ids.size)
-        gap[1:] = self.y[ids[:-1]] - self.length[ids[:-1]] - y[1:]
-        dv[1:] = v[1:] - self.v[ids[:-1]]
-        end_gap = RAMP_END - y  # the end of the ramp lane is a standing obstacle
-        at_end = end_gap < gap
-        gap = np.where(at_end, end_gap, gap)
-        dv = np.where(at_end, v, dv)
-        return _idm(v, gap, dv, v0)
-
-    def _record(self, frame: int, ids: np.ndarray, lane: int, acc: np.ndarray) -> None:
-        """Append the file rows of lane ``lane`` (cars front to back) for the recorded cars."""
-        keep = self.y[ids] < ROAD_END
-        if not keep.any():
-            return
-        n = ids.size
-        lead = np.r_[-1, ids[:-1]]
-        follow = np.r_[ids[1:], -1]
-        lead_seen = (lead >= 0) & (self.y[np.maximum(lead, 0)] < ROAD_END)
-        follow_seen = (follow >= 0) & (self.y[np.maximum(follow, 0)] < ROAD_END)
-        prec = np.where(lead_seen, lead + 1, 0)
-        foll = np.where(follow_seen, follow + 1, 0)
-        sh = np.where(lead_seen, np.round(self.y[np.maximum(lead, 0)] - self.y[ids], 3), 0.0)
-        v = self.v[ids]
-        th = np.where(lead_seen, np.where(v > 0, np.round(sh / np.where(v > 0, v, 1.0), 3),
-                                          9999.99), 0.0)
-        x = LANE_WIDTH * (lane - 0.5) + self.x_off[ids]
-        if lane == MAIN_LANE:  # a merged ramp car drifts from the lane line to the centre
-            since = frame - self.merge_frame[ids]
-            drift = np.where(self.merge_frame[ids] >= 0, np.clip(1.0 - since / 30.0, 0.0, 1.0), 0.0)
-            x = x + 0.5 * LANE_WIDTH * drift
-        rows = np.column_stack([ids + 1, np.full(n, frame), np.round(x, 3), self.y[ids], v, acc,
-                                np.full(n, lane), prec, foll, sh, th])
-        self.rows.append(rows[keep])
-
-    def _move(self, ids: np.ndarray, acc: np.ndarray) -> None:
-        y1, v1 = kinematic_step(self.y[ids], self.v[ids], acc, DT)
-        stopped = v1 < 0
-        if stopped.any():  # cars do not reverse: stop within the frame
-            self.stats["stopped_frames"] += int(stopped.sum())
-            v1 = np.where(stopped, 0.0, v1)
-            y1 = np.where(stopped, self.y[ids] + 0.5 * self.v[ids] * DT, y1)
-        self.y[ids] = np.round(y1, 3)
-        self.v[ids] = np.round(v1, 3)
-
-    def _merge(self, frame: int) -> None:
-        """Ramp cars past their merge point move into lane 6 when the gap beside them is at
-        least MIN_MERGE_GAP ahead and behind; they wait (stopping before RAMP_END) if not."""
-        if self.order7.size == 0:
-            return
-        for i in self.order7[self.y[self.order7] >= self.merge_y[self.order7]]:
-            y6 = self.y[self.order6]
-            k = int(np.searchsorted(-y6, -self.y[i], side="right"))  # cars 0..k-1 are ahead
-            front = (y6[k - 1] - self.length[self.order6[k - 1]] - self.y[i]) if k > 0 else np.inf
-            back = (self.y[i] - self.length[i] - y6[k]) if k < y6.size else np.inf
-            if front >= MIN_MERGE_GAP and back >= MIN_MERGE_GAP:
-                self.order6 = np.insert(self.order6, k, i)
-                self.order7 = self.order7[self.order7 != i]
-                self.merge_frame[i] = frame
-                self.stats["merges"] += 1
-
-    def _exit(self) -> int:
-        gone = self.y[self.order6] >= SIM_END
-        if gone.any():
-            self.order6 = self.order6[~gone]
-            self.exited += int(gone.sum())
-        return int(gone.sum())
-
-    def done(self) -> bool:
-        return (self.main_entered == self.n_main and self.ramp_entered == self.n_ramp
-                and self.order6.size == 0 and self.order7.size == 0)
-
-    def step(self, frame: int) -> int:
-        """Frame ``frame``: enter, act, record, move, then merge and exit into frame + 1."""
-        self._enter(frame)
-        acc6 = self._lane6_accel(frame)
-        acc7 = self._lane7_accel()
-        self._record(frame, self.order6, MAIN_LANE, acc6)
-        self._record(frame, self.order7, RAMP_LANE, acc7)
-        self._move(self.order6, acc6)
-        self._move(self.order7, acc7)
-        self._merge(frame + 1)
-        return self._exit()
+def _params() -> np.ndarray:
+    values = {"dt": DT, "road_end": ROAD_END, "sim_end": SIM_END, "free_gap": FREE_GAP,
+              "ramp_end": RAMP_END, "min_merge_gap": MIN_MERGE_GAP, "ramp_room": RAMP_ROOM,
+              "entry_window": ENTRY_WINDOW, "entry_pull": ENTRY_PULL,
+              "entry_vmin": ENTRY_SPEED[0], "entry_vmax": ENTRY_SPEED[1],
+              "knot_spacing": KNOT_SPACING, "lane_width": LANE_WIDTH, "idm_a": IDM[0],
+              "idm_b": IDM[1], "idm_s0": IDM[2], "idm_T": IDM[3]}
+    return np.array([values[k] for k in _P_NAMES], dtype=np.float64)
 
 
-def _frames_table(traffic: _Traffic) -> pd.DataFrame:
-    cols = np.concatenate(traffic.rows)
-    df = pd.DataFrame({
-        "vehicle": cols[:, 0].astype(np.int64),
-        "frame": cols[:, 1].astype(np.int64),
-        "local_x": cols[:, 2],
-        "local_y": cols[:, 3],
-        "vel": cols[:, 4],
-        "acc": cols[:, 5],
-        "lane": cols[:, 6].astype(np.int64),
-        "preceding": cols[:, 7].astype(np.int64),
-        "following": cols[:, 8].astype(np.int64),
-        "space_headway": cols[:, 9],
-        "time_headway": cols[:, 10],
-    })
+def _traffic(rng: np.random.Generator, ss: StateSpace, policies: np.ndarray, edges: np.ndarray,
+             n_main: int, n_ramp: int, progress: bool) -> tuple[np.ndarray, np.ndarray,
+                                                                 dict[str, np.ndarray], dict[str, int]]:
+    """Simulate until every car has left; returns (rows, car-A rows, per-vehicle arrays, counts)."""
+    n = n_main + n_ramp
+    # per vehicle, by id - 1 (ids are given in order of entry)
+    veh = {"length": np.round(rng.uniform(14.0, 17.0, n), 3),
+           "width": np.round(rng.uniform(5.8, 6.8, n), 3)}
+    x_off = rng.normal(0.0, 0.4, n)
+    v_off = rng.normal(0.0, 2.0, n)
+    # per mainline car, by order of entry
+    is_head = rng.random(n_main) < HEAD_SHARE
+    entry_gap = np.where(is_head, rng.uniform(FREE_GAP + 10.0, FREE_GAP + 150.0, n_main),
+                         20.0 + rng.gamma(4.0, 10.0, n_main))
+    entry_dv = rng.normal(0.0, 1.5, n_main)
+    head_dv = rng.normal(0.0, 3.0, n_main)
+    # per ramp car: released once mainline car number release[j] has entered
+    release = np.sort(rng.integers(0, max(n_main, 1), n_ramp)).astype(np.int64)
+    ramp_merge_y = rng.uniform(MERGE_ZONE[0], MERGE_POINT_MAX, n_ramp)
+    ramp_speed_off = rng.uniform(-3.0, 1.0, n_ramp)
+    ramp_dv = rng.uniform(0.0, 6.0, n_ramp)
+    knots = rng.uniform(25.0, 55.0, 8 + int(n * 8.0 / KNOT_SPACING))  # 8 s per vehicle: ample
+
+    y, v = np.zeros(n), np.zeros(n)
+    lane = np.zeros(n, dtype=np.int64)
+    free = np.zeros(n, dtype=np.bool_)
+    merge_y = np.full(n, np.inf)
+    merge_frame = np.full(n, -1, dtype=np.int64)
+    speed_off = np.zeros(n)
+    acc = np.zeros(n)
+    ord6 = np.zeros(n + 1, dtype=np.int64)
+    ord7 = np.zeros(n + 1, dtype=np.int64)
+    C = np.zeros(11, dtype=np.int64)
+    C[_C_FRAME] = FRAME0
+    cdf = np.ascontiguousarray(np.cumsum(policies, axis=2))
+    inner = np.ascontiguousarray(edges[1:-1], dtype=np.float64)
+    lo_k, hi_k = _accel_grid(ss)
+    p = _params()
+    cap = max(CHUNK_FRAMES * 64, 4 * (n + 2))  # rows per call: many frames of a full road
+    pool = rng.random(2 * cap)
+    rows_out: list[np.ndarray] = []
+    car_a_out: list[np.ndarray] = []
+    max_frames = 20_000 + 2_000 * n  # a stalled road is a bug, not a long wait
+    with tqdm(total=n, unit="veh", desc="simulate", disable=not progress, file=sys.stderr) as bar:
+        while not C[_C_DONE]:
+            if C[_C_FRAME] - FRAME0 > max_frames:
+                raise RuntimeError(f"simulate: traffic did not clear in {max_frames} frames")
+            if C[_C_POOL] + 2 * (n + 2) > pool.size:  # fresh uniforms, in a seeded order
+                pool = rng.random(2 * cap)
+                C[_C_POOL] = 0
+            rows = np.empty((cap, _ROW_COLS))
+            car_a = np.empty((cap, 6))
+            before = int(C[_C_EXITED])
+            nr, na = _run_frames(p, C, knots, y, v, veh["length"], x_off, v_off, lane, free,
+                                 merge_y, merge_frame, speed_off, ord6, ord7, entry_gap, is_head,
+                                 entry_dv, head_dv, release, ramp_merge_y, ramp_speed_off, ramp_dv,
+                                 cdf, inner, lo_k, hi_k, ss.gap_edges, ss.relvel_edges, pool, acc,
+                                 rows, car_a, CHUNK_FRAMES)
+            rows_out.append(rows[:nr].copy())
+            car_a_out.append(car_a[:na].copy())
+            bar.update(int(C[_C_EXITED]) - before)
+    counts = {"n_frames": int(C[_C_FRAME] - FRAME0), "stopped_frames": int(C[_C_STOPPED]),
+              "merges": int(C[_C_MERGES])}
+    return np.concatenate(rows_out), np.concatenate(car_a_out), veh, counts
+
+
+def _frames_table(rows: np.ndarray, veh: dict[str, np.ndarray]) -> pd.DataFrame:
+    ints = {"vehicle": 0, "frame": 1, "lane": 6, "preceding": 7, "following": 8}
+    floats = {"local_x": 2, "local_y": 3, "vel": 4, "acc": 5, "space_headway": 9,
+              "time_headway": 10}
+    df = pd.DataFrame({**{k: rows[:, c].astype(np.int64) for k, c in ints.items()},
+                       **{k: rows[:, c] for k, c in floats.items()}})
     df = df.sort_values(["vehicle", "frame"], kind="stable").reset_index(drop=True)
     idx = df["vehicle"].to_numpy() - 1
     df["total_frames"] = df.groupby("vehicle")["frame"].transform("size").astype(np.int64)
-    df["global_time"] = GLOBAL_TIME0 + (df["frame"].to_numpy() - FRAME0) * int(DT * 1000)
+    df["global_time"] = GLOBAL_TIME0 + (df["frame"].to_numpy() - FRAME0) * round(DT * 1000)
     c, s = math.cos(GLOBAL_ANGLE), math.sin(GLOBAL_ANGLE)
     x, y = df["local_x"].to_numpy(), df["local_y"].to_numpy()
     df["global_x"] = np.round(GLOBAL_ORIGIN[0] + c * x - s * y, 3)
     df["global_y"] = np.round(GLOBAL_ORIGIN[1] + s * x + c * y, 3)
-    df["length"] = traffic.length[idx]
-    df["width"] = traffic.width[idx]
+    df["length"] = veh["length"][idx]
+    df["width"] = veh["width"][idx]
     df["v_class"] = np.int64(2)  # auto
     return df[list(NGSIM_COLUMNS)]
 
 
-def _car_a_table(traffic: _Traffic) -> pd.DataFrame:
-    if not traffic.car_a:
-        return pd.DataFrame({c: pd.Series(dtype=np.float64 if c == "y" else np.int64)
-                             for c in CAR_A_COLUMNS})
-    a = np.concatenate(traffic.car_a)
+def _car_a_table(a: np.ndarray) -> pd.DataFrame:
     df = pd.DataFrame({"vehicle": a[:, 0].astype(np.int64), "frame": a[:, 1].astype(np.int64),
                        "y": a[:, 2], "state": a[:, 3].astype(np.int64),
                        "action": a[:, 4].astype(np.int64), "section": a[:, 5].astype(np.int64)})
     return df.sort_values(["vehicle", "frame"], kind="stable").reset_index(drop=True)
-
-
-def simulate(*, seed: int = 0, n_vehicles: int = 1500,
-             sections: Sequence[float] = DEFAULT_SECTIONS, single_policy: bool = False,
-             statespace: StateSpace | None = None, progress: bool = False) -> Simulation:
-    """Simulate lane-6 traffic with a merging on-ramp; see the module docstring.
-
-    ``n_vehicles`` counts every vehicle that drives in lane 6, merged ramp cars included
-    (a share ``RAMP_SHARE`` of them comes from the ramp).  ``sections`` are the section
-    edges (ft); ``single_policy`` uses one reward and policy for the whole road
-    ``[sections[0], sections[-1]]``.  Everything random comes from ``seed``.
-    """
-    ss = statespace if statespace is not None else thesis()
-    edges = check_sections(sections)
-    if int(n_vehicles) < 2:
-        raise InputError(f"--vehicles: need at least 2 vehicles, got {n_vehicles}")
-    n_vehicles = int(n_vehicles)
-    if single_policy:
-        edges = np.array([edges[0], edges[-1]])
-    bounds = np.column_stack([edges[:-1], edges[1:]])
-    styles = section_styles(bounds.shape[0])
-    model = true_model(ss, styles, seed=seed)
-
-    seq = np.random.SeedSequence(seed)
-    rng = np.random.default_rng(seq.spawn(1)[0])
-    n_ramp = int(round(RAMP_SHARE * n_vehicles))
-    traffic = _Traffic(rng, ss, model["policies"], edges, n_vehicles - n_ramp, n_ramp)
-    max_frames = 2000 + 400 * n_vehicles  # a stalled road is a bug, not a long wait
-    frame = FRAME0
-    with tqdm(total=n_vehicles, unit="veh", desc="simulate", disable=not progress,
-              file=sys.stderr) as bar:
-        while not traffic.done():
-            if frame - FRAME0 > max_frames:
-                raise RuntimeError(f"simulate: traffic did not clear in {max_frames} frames")
-            bar.update(traffic.step(frame))
-            frame += 1
-
-    frames = _frames_table(traffic)
-    car_a = _car_a_table(traffic)
-    lane6 = frames["lane"].to_numpy() == MAIN_LANE
-    stats = {**traffic.stats,
-             "n_frames": int(frame - FRAME0),
-             "rows": int(len(frames)),
-             "lane6_rows": int(lane6.sum()),
-             "lane6_vehicles": int(frames.loc[lane6, "vehicle"].nunique()),
-             "ramp_vehicles": n_ramp,
-             "car_a_rows": int(len(car_a)),
-             "negative_gap_frames": int(_negative_gaps(frames))}
-    truth = {
-        "bounds": bounds.tolist(),
-        "rewards": model["rewards"].tolist(),
-        "c": model["c"].tolist(),
-        "policies": model["policies"].tolist(),
-        "styles": [{"name": s.name, "gap_target": s.gap_target, "tau": s.tau, "c": s.c}
-                   for s in styles],
-        "reward_model": {"k_brake": K_BRAKE, "k_accel": K_ACCEL, "v_open": V_OPEN, "v_close": V_CLOSE,
-                         "sigma": SIGMA},
-        "seed": int(seed),
-        "n_vehicles": n_vehicles,
-        "n_vehicles_counts": "every vehicle that drives in lane 6, merged ramp cars included",
-        "single_policy": bool(single_policy),
-        "statespace": ss.to_dict(),
-        "gamma": GAMMA,
-        "transition": {"n_samples": DEFAULT_SAMPLES, "seed": int(seed), "dt": DT,
-                       "start": "uniform in cell (no observed points)"},
-        "value_iteration_eps": VI_EPS,
-        "merge_zone": list(MERGE_ZONE),
-        "road_end": ROAD_END,
-        "stats": stats,
-    }
-    return Simulation(frames=frames, truth=truth, car_a=car_a, stats=stats)
 
 
 def _negative_gaps(frames: pd.DataFrame) -> int:
@@ -615,36 +654,152 @@ def _negative_gaps(frames: pd.DataFrame) -> int:
     return int(((j["space_headway"] - j["lead_length"]) < 0).sum())
 
 
+def simulate(*, seed: int = 0, n_vehicles: int = 1500,
+             sections: Sequence[float] = DEFAULT_SECTIONS, single_policy: bool = False,
+             statespace: StateSpace | None = None, progress: bool = False) -> Simulation:
+    """Simulate lane-6 traffic with a merging on-ramp; see the module docstring.
+
+    ``n_vehicles`` counts every vehicle that drives in lane 6, merged ramp cars included
+    (a share ``RAMP_SHARE`` of them comes from the ramp).  ``sections`` are the section
+    edges (ft); ``single_policy`` uses one reward and policy for the whole road
+    ``[sections[0], sections[-1]]``.  Every random draw comes from ``seed``.
+    """
+    ss = statespace if statespace is not None else thesis()
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InputError(f"--seed: must be a whole number >= 0, got {seed!r}")
+    edges = check_sections(sections)
+    try:
+        n_vehicles = int(n_vehicles)
+    except (TypeError, ValueError):
+        raise InputError(f"--vehicles: not a whole number: {n_vehicles!r}") from None
+    if n_vehicles < 2:
+        raise InputError(f"--vehicles: need at least 2 vehicles, got {n_vehicles}")
+    if single_policy:
+        edges = np.array([edges[0], edges[-1]])
+    bounds = np.column_stack([edges[:-1], edges[1:]])
+    styles = section_styles(bounds.shape[0])
+    model = true_model(ss, styles, seed=seed)
+
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+    n_ramp = int(round(RAMP_SHARE * n_vehicles))
+    rows, car_a_rows, veh, counts = _traffic(rng, ss, model["policies"], edges,
+                                             n_vehicles - n_ramp, n_ramp, progress)
+    frames = _frames_table(rows, veh)
+    car_a = _car_a_table(car_a_rows)
+    lane6 = frames["lane"].to_numpy() == MAIN_LANE
+    stats = {**counts,
+             "rows": int(len(frames)),
+             "lane6_rows": int(lane6.sum()),
+             "lane6_vehicles": int(frames.loc[lane6, "vehicle"].nunique()),
+             "ramp_vehicles": n_ramp,
+             "car_a_rows": int(len(car_a)),
+             "negative_gap_frames": _negative_gaps(frames)}
+    truth = {
+        "bounds": bounds.tolist(),
+        "rewards": model["rewards"].tolist(),
+        "c": model["c"].tolist(),
+        "policies": model["policies"].tolist(),
+        "styles": [{"name": st.name, **{f: getattr(st, f) for f in STYLE_FIELDS}}
+                   for st in styles],
+        "reward_model": {"gap_deadband": GAP_DEADBAND, "v_open": V_OPEN, "v_close": V_CLOSE,
+                         "safe_gap": SAFE_GAP, "safe_brake": SAFE_BRAKE,
+                         "safe_opening": SAFE_OPENING, "sigma": SIGMA, "r_max": R_MAX},
+        "seed": int(seed),
+        "n_vehicles": n_vehicles,
+        "n_vehicles_counts": "every vehicle that drives in lane 6, merged ramp cars included",
+        "single_policy": bool(single_policy),
+        "statespace": ss.to_dict(),
+        "gamma": GAMMA,
+        "transition": {"n_samples": DEFAULT_SAMPLES, "seed": int(seed), "dt": DT,
+                       "start": "uniform in cell (no observed points)"},
+        "solver": model["solver"],
+        "merge_zone": list(MERGE_ZONE),
+        "road_end": ROAD_END,
+        "free_gap": FREE_GAP,
+        "stats": stats,
+    }
+    return Simulation(frames=frames, truth=truth, car_a=car_a, stats=stats)
+
+
 # ----------------------------------------------------------------------------------------
 # files
 
 
-def write_ngsim(path: Path | str, frames: pd.DataFrame) -> Path:
-    """Write the 18 native NGSIM columns, space-separated, no header, atomically.
+@numba.njit(cache=True, nogil=True)
+def _ascii_rows(vals: np.ndarray, decimals: np.ndarray, out: np.ndarray) -> int:
+    """Write ``vals[r, j] / 10**decimals[j]`` as fixed-point text, space-separated, one line
+    per row, into the byte buffer ``out``; returns the number of bytes written."""
+    pos = 0
+    digits = np.empty(24, dtype=np.uint8)
+    for r in range(vals.shape[0]):
+        for j in range(vals.shape[1]):
+            if j > 0:
+                out[pos] = 32
+                pos += 1
+            x = vals[r, j]
+            if x < 0:
+                out[pos] = 45
+                pos += 1
+                x = -x
+            nd = 0
+            while x > 0 or nd <= decimals[j]:
+                digits[nd] = 48 + x % 10
+                x //= 10
+                nd += 1
+            for k in range(nd - 1, -1, -1):
+                if k == decimals[j] - 1:
+                    out[pos] = 46
+                    pos += 1
+                out[pos] = digits[k]
+                pos += 1
+        out[pos] = 10
+        pos += 1
+    return pos
 
-    Ids are written as integers and every other column with 3 decimals.
+
+def format_ngsim(frames: pd.DataFrame) -> bytes:
+    """The native NGSIM text of ``frames``: 18 columns, space-separated, no header; ids as
+    integers, every other column with 3 decimals.
+
+    The text is that of ``"%.3f"`` for values on the 0.001 grid (all the simulator writes),
+    except that zero is never "-0.000"; values off the grid are rounded to the nearest
+    thousandth, ties to even.
     """
     missing = [c for c in NGSIM_COLUMNS if c not in frames.columns]
     if missing:
-        raise ValueError(f"write_ngsim: missing columns {missing}")
-    df = frames[list(NGSIM_COLUMNS)].copy()
-    for c in INT_COLUMNS:
-        df[c] = df[c].astype(np.int64)
-    for c in NGSIM_COLUMNS:
-        if c not in INT_COLUMNS:
-            df[c] = df[c].astype(np.float64)
-    text = df.to_csv(None, sep=" ", header=False, index=False, float_format="%.3f",
-                     lineterminator="\n")
-    return write_text(Path(path), text)
+        raise ValueError(f"format_ngsim: missing columns {missing}")
+    decimals = np.array([0 if c in INT_COLUMNS else 3 for c in NGSIM_COLUMNS], dtype=np.int64)
+    cols = []
+    for c, d in zip(NGSIM_COLUMNS, decimals, strict=True):
+        x = frames[c].to_numpy()
+        if d == 0:
+            cols.append(np.asarray(x, dtype=np.int64))
+        else:
+            x = np.asarray(x, dtype=np.float64)
+            if not np.all(np.abs(x) < 1e12):  # also rules out NaN and inf
+                raise ValueError(f"format_ngsim: column {c} has values that are not finite "
+                                 "or too large")
+            cols.append(np.rint(x * 1000.0).astype(np.int64))
+    vals = np.ascontiguousarray(np.column_stack(cols)) if cols else np.zeros((0, 18), np.int64)
+    out = np.empty(max(vals.shape[0], 1) * 18 * 22, dtype=np.uint8)
+    return out[:_ascii_rows(vals, decimals, out)].tobytes()
+
+
+def write_ngsim(path: Path | str, frames: pd.DataFrame) -> Path:
+    """Write the 18 native NGSIM columns (:func:`format_ngsim`) atomically."""
+    return write_bytes(Path(path), format_ngsim(frames))
 
 
 def simulate_to_dir(out_dir: Path | str, **kwargs: Any) -> dict[str, Path]:
-    """Simulate and write ``trajectories-sim.txt``, ``truth.json`` and ``truth_frames.parquet``.
+    """Simulate and write ``trajectories-sim.txt`` (native NGSIM), ``truth.json`` and
+    ``truth_frames.parquet`` (car A's true states and actions) into ``out_dir``.
 
-    ``kwargs`` go to :func:`simulate`.  Returns the paths by role.
+    ``kwargs`` go to :func:`simulate`.  Returns the paths by role: ``trajectories``,
+    ``truth``, ``truth_frames``.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
     sim = simulate(**kwargs)
     paths = {
         "trajectories": write_ngsim(out / TRAJECTORIES_FILE, sim.frames),

@@ -5,12 +5,14 @@ from V = 0 until max|V' - V| < eps (1 - gamma) / gamma, eps = 0.1).
 
 The shipped path is exact and compiled:
 
-* :class:`SparseT` holds T in compressed rows (each (s, a) reaches at most ``2 w + 1``
-  states, w = 12 for the thesis's state space) and the static fill pattern of the LU
-  factors of ``I - gamma P_pi``.  That pattern is the same for every policy pi, because
+* :class:`SparseT` holds, for each (s, a), its few reachable next states (the band: at most
+  ``2 w + 1`` ids, w = 12 for the thesis's state space, and at most 6 nonzeros in practice)
+  and the static fill pattern of the LU factors of ``I - gamma P_pi``.  That pattern is the same for every policy pi, because
   ``P_pi``'s nonzeros always lie inside the union over actions of T's nonzeros.
 * :func:`solve_exact` / :func:`q_exact` / :func:`q_exact_batch` run Howard's policy
-  iteration: evaluate the policy exactly with a sparse LU solve (no pivoting is needed:
+  iteration from a near-optimal start (one solve of the action-averaged model, then four
+  Gauss-Seidel Bellman passes): evaluate the policy exactly with a sparse LU solve (no
+  pivoting is needed:
   ``I - gamma P_pi`` is strictly diagonally dominant by rows for gamma < 1, and Gaussian
   elimination keeps that property), improve greedily, stop when no state gains more than
   ``1e-12 (1 + |Q|)``.  The result satisfies the Bellman optimality equation to round-off
@@ -19,13 +21,14 @@ The shipped path is exact and compiled:
   checks.
 
 Agreement bound (VI vs exact).  VI stops at V_k with ``|V_k - V_{k-1}| < eps (1-gamma)/gamma``,
-so ``|V_k - V*| < eps`` and ``Q_vi = R + gamma T V_k`` is within ``gamma eps`` of Q*.  For
-rewards >= 0 (every prior reward), VI from V = 0 rises monotonically, so
-``0 <= V* - V_k < eps``; the action-to-action spread of the error in Q(s, .) is then below
-``gamma eps``, and since softmax ignores a per-state shift and its Jacobian has
-infinity-norm at most 1/2, ``max |pi_vi - pi*| <= c gamma eps / 4`` (0.2475 at c = 10,
-eps = 0.1).  In practice the error of V is nearly constant over states and the policies agree
-far closer (see tests/test_solve.py).
+so ``|V_k - V*| < eps``.  For rewards >= 0 (every prior reward) VI from V = 0 rises
+monotonically, so ``0 <= V* - V_k < eps`` and the error of ``Q_vi = R + gamma T V_k``,
+``e(s, a) = gamma sum_s' T (V* - V_k)``, lies in ``[0, gamma eps)``: its spread over the actions
+of a state is below ``gamma eps``.  Softmax ignores a per-state shift, and by the mean value
+theorem ``|softmax(x) - softmax(y)|_i <= p_i (1 - p_i) span(x - y) <= span(x - y) / 4``, so
+``max |pi_vi - pi*| <= c gamma eps / 4`` (0.2475 at c = 10, eps = 0.1).  In practice V*'s
+error is nearly constant over states and the policies agree far closer (max 0.008 at c = 10
+over 300 prior rewards on the thesis's T; tests/test_solve.py checks 1e-2).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import numpy as np
 
 IMPROVE_TOL = 1e-12  # relative gain a state must show to switch action (prevents cycling)
 MAX_PI_ITER = 500
+INIT_SWEEPS = 4  # Gauss-Seidel passes that build the starting policy (0: myopic)
 
 
 def value_iteration(T: np.ndarray, R: np.ndarray, gamma: float = 0.99, eps: float = 0.1,
@@ -73,22 +77,23 @@ def softmax_policy(Q: np.ndarray, c: float | np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SparseT:
-    """T[s, a, s'] in compressed rows plus the LU fill pattern of ``I - gamma P_pi``.
+    """T[s, a, s'] as, for each (s, a), its ``width`` reachable next states, plus LU structure.
 
-    Row ``r = s * A + a`` holds next states ``indices[indptr[r]:indptr[r + 1]]`` with
-    probabilities ``data[...]``.  ``bandwidth`` is the largest ``|s' - s|`` reached.
-    The LU fields describe a right-looking elimination over the fixed pattern: ``ent[e]`` is
-    the position in the packed LU array of entry (s, indices[e]) of row r's state s, ``diag``
-    the positions of the diagonal, and for pivot k the ranges ``k_ptr`` (rows i > k with
-    L[i, k] != 0: ``l_pos``, ``l_row``), ``u_ptr`` (columns j > k of U's row k: ``u_pos``,
-    ``u_col``) and, per (k, i), ``upd_ptr``/``upd_pos`` (positions of (i, j) for those j).
+    ``nxt[s, a, k]`` / ``prob[s, a, k]`` are the next states and their probabilities, padded
+    with (s, 0.0); ``self_prob[s, a] = T[s, a, s]``; ``bandwidth`` is the largest ``|s' - s|``.
+    The LU fields describe a right-looking elimination of ``I - gamma P`` over the fixed fill
+    pattern of the union over actions of T's nonzeros: ``ent[s, a, k]`` is the position in the
+    packed LU array of entry (s, nxt[s, a, k]), ``diag`` the positions of the diagonal, and
+    for pivot k, ``k_ptr`` delimits the rows i > k with L[i, k] != 0 (positions ``l_pos``, rows
+    ``l_row``), ``u_ptr`` the columns j > k of U's row k (``u_pos``, ``u_col``), and per (k, i)
+    ``upd_ptr``/``upd_pos`` the positions of (i, j) for those j.
     """
 
     n_states: int
     n_actions: int
-    indptr: np.ndarray
-    indices: np.ndarray
-    data: np.ndarray
+    nxt: np.ndarray
+    prob: np.ndarray
+    self_prob: np.ndarray
     bandwidth: int
     lu_nnz: int
     ent: np.ndarray
@@ -101,6 +106,8 @@ class SparseT:
     u_col: np.ndarray
     upd_ptr: np.ndarray
     upd_pos: np.ndarray
+    offsets: np.ndarray
+    toff: np.ndarray
 
     @classmethod
     def from_dense(cls, T: np.ndarray) -> SparseT:
@@ -111,36 +118,39 @@ class SparseT:
         if np.any(T < 0) or not np.all(np.isfinite(T)):
             raise ValueError("SparseT: T must be finite and non-negative")
         S, A, _ = T.shape
-        flat = T.reshape(S * A, S)
-        rows, cols = np.nonzero(flat)
-        indptr = np.zeros(S * A + 1, dtype=np.int64)
-        np.cumsum(np.bincount(rows, minlength=S * A), out=indptr[1:])
-        data = flat[rows, cols].astype(np.float64)
-        indices = cols.astype(np.int64)
-        src = rows // A
-        bandwidth = int(np.max(np.abs(indices - src))) if indices.size else 0
+        nz = T > 0
+        width = max(1, int(nz.sum(axis=2).max()))
+        nxt = np.repeat(np.arange(S)[:, None, None], A, axis=1).repeat(width, axis=2)
+        prob = np.zeros((S, A, width))
+        src, act, dst = np.nonzero(nz)
+        slot = np.zeros(S * A, dtype=np.int64)
+        k = np.empty(src.size, dtype=np.int64)
+        for e, r in enumerate(src * A + act):  # slot of each nonzero within its row
+            k[e] = slot[r]
+            slot[r] += 1
+        nxt[src, act, k] = dst
+        prob[src, act, k] = T[src, act, dst]
+        bandwidth = int(np.max(np.abs(dst - src))) if dst.size else 0
 
-        # Static fill pattern of the LU of I - gamma P_pi for every pi.
-        P = np.zeros((S, S), dtype=bool)
-        P[src, indices] = True
-        P[np.arange(S), np.arange(S)] = True
-        for k in range(S):
-            below = np.nonzero(P[k + 1:, k])[0] + k + 1
-            right = P[k, k + 1:]
+        # Static fill pattern of the LU of I - gamma P_pi, the same for every pi.
+        P = nz.any(axis=1) | np.eye(S, dtype=bool)
+        for j in range(S):
+            below = np.nonzero(P[j + 1:, j])[0] + j + 1
+            right = P[j, j + 1:]
             if below.size and right.any():
-                P[below, k + 1:] |= right
+                P[below, j + 1:] |= right
         ii, jj = np.nonzero(P)
         posmap = np.full((S, S), -1, dtype=np.int64)
         posmap[ii, jj] = np.arange(ii.size)
         k_ptr, l_pos, l_row, u_ptr, u_pos, u_col, upd_ptr, upd_pos = [0], [], [], [0], [], [], [0], []
-        for k in range(S):
-            below = np.nonzero(P[k + 1:, k])[0] + k + 1
-            right = np.nonzero(P[k, k + 1:])[0] + k + 1
-            u_pos.extend(posmap[k, right].tolist())
+        for j in range(S):
+            below = np.nonzero(P[j + 1:, j])[0] + j + 1
+            right = np.nonzero(P[j, j + 1:])[0] + j + 1
+            u_pos.extend(posmap[j, right].tolist())
             u_col.extend(right.tolist())
             u_ptr.append(len(u_pos))
             for i in below:
-                l_pos.append(int(posmap[i, k]))
+                l_pos.append(int(posmap[i, j]))
                 l_row.append(int(i))
                 upd_pos.extend(posmap[i, right].tolist())
                 upd_ptr.append(len(upd_pos))
@@ -149,34 +159,36 @@ class SparseT:
         def i64(x: list[int] | np.ndarray) -> np.ndarray:
             return np.asarray(x, dtype=np.int64)
 
-        return cls(n_states=S, n_actions=A, indptr=indptr, indices=indices, data=data,
-                   bandwidth=bandwidth, lu_nnz=int(ii.size), ent=posmap[src, indices],
+        # the same T by offset: toff[o, a, s] = T[s, a, s + offsets[o]] (for vectorised sums)
+        offsets = np.unique(dst - src) if dst.size else np.zeros(1, dtype=np.int64)
+        toff = np.zeros((offsets.size, A, S))
+        toff[np.searchsorted(offsets, dst - src), act, src] = T[src, act, dst]
+        rows = np.arange(S)[:, None, None]
+        return cls(n_states=S, n_actions=A, nxt=nxt, prob=prob,
+                   self_prob=T[np.arange(S), :, np.arange(S)].copy(), bandwidth=bandwidth,
+                   lu_nnz=int(ii.size), ent=posmap[rows, nxt],
                    diag=posmap[np.arange(S), np.arange(S)], k_ptr=i64(k_ptr), l_pos=i64(l_pos),
                    l_row=i64(l_row), u_ptr=i64(u_ptr), u_pos=i64(u_pos), u_col=i64(u_col),
-                   upd_ptr=i64(upd_ptr), upd_pos=i64(upd_pos))
+                   upd_ptr=i64(upd_ptr), upd_pos=i64(upd_pos), offsets=offsets.astype(np.int64),
+                   toff=toff)
 
     def kernel_args(self) -> tuple[np.ndarray, ...]:
         """The arrays the compiled kernels take, in their order."""
-        return (self.indptr, self.indices, self.data, self.ent, self.diag, self.k_ptr,
-                self.l_pos, self.l_row, self.u_ptr, self.u_pos, self.u_col, self.upd_ptr,
-                self.upd_pos)
+        return (self.nxt, self.prob, self.self_prob, self.ent, self.diag, self.k_ptr, self.l_pos,
+                self.l_row, self.u_ptr, self.u_pos, self.u_col, self.upd_ptr, self.upd_pos,
+                self.offsets, self.toff)
 
     def to_dense(self) -> np.ndarray:
         S, A = self.n_states, self.n_actions
-        T = np.zeros((S * A, S))
-        rows = np.repeat(np.arange(S * A), np.diff(self.indptr))
-        T[rows, self.indices] = self.data
-        return T.reshape(S, A, S)
+        T = np.zeros((S, A, S))
+        s, a, _ = np.indices(self.nxt.shape)
+        np.add.at(T, (s, a, self.nxt), self.prob)
+        return T
 
     def expect(self, V: np.ndarray) -> np.ndarray:
         """``sum_s' T[s, a, s'] V[..., s']`` for V of shape (..., S): shape (..., S, A)."""
-        from scipy.sparse import csr_matrix
-
         V = np.asarray(V, dtype=np.float64)
-        S, A = self.n_states, self.n_actions
-        M = csr_matrix((self.data, self.indices, self.indptr), shape=(S * A, S))
-        out = (M @ V.reshape(-1, S).T).T
-        return out.reshape(V.shape[:-1] + (S, A))
+        return (self.prob * V[..., self.nxt]).sum(axis=-1)
 
 
 def as_sparse(T: np.ndarray | SparseT) -> SparseT:
@@ -189,72 +201,171 @@ def as_sparse(T: np.ndarray | SparseT) -> SparseT:
 
 @nb.njit(cache=True, nogil=True)
 def expected_next(tk, V, out):  # type: ignore[no-untyped-def]
-    """out[s, a] = sum_s' T[s, a, s'] V[s'] (compressed rows)."""
-    indptr, indices, data = tk[0], tk[1], tk[2]
-    S, A = out.shape
+    """out[s, a] = sum_s' T[s, a, s'] V[s']."""
+    nxt, prob = tk[0], tk[1]
+    S, A, K = nxt.shape
     for s in range(S):
         for a in range(A):
-            r = s * A + a
             acc = 0.0
-            for e in range(indptr[r], indptr[r + 1]):
-                acc += data[e] * V[indices[e]]
+            for k in range(K):
+                acc += prob[s, a, k] * V[nxt[s, a, k]]
             out[s, a] = acc
 
 
 @nb.njit(cache=True, nogil=True)
-def policy_iteration_kernel(tk, R, gamma, Q, V, cont, lu, rhs, pol):  # type: ignore[no-untyped-def]
-    """Howard's policy iteration with exact sparse-LU policy evaluation; fills Q, V, pol.
+def expected_next_t(tk, V, Vp, contT):  # type: ignore[no-untyped-def]
+    """contT[a, s] = sum_s' T[s, a, s'] V[s'] by offset: contiguous loops that vectorise.
 
-    ``cont`` receives ``sum_s' T V*`` (so ``Q = R + gamma cont``); ``lu`` (lu_nnz,) and
-    ``rhs`` (S,) are workspace.  Starts from the myopic policy argmax_a R(s, a).  Returns the
-    number of policy evaluations (-1 if MAX_PI_ITER was reached).
+    ``Vp`` (S + 2 W) is workspace, W the largest |offset|; it holds V with W zeros each side,
+    so every index below is non-negative (which lets the compiler vectorise).
     """
-    (indptr, indices, data, ent, diag, k_ptr, l_pos, l_row, u_ptr, u_pos, u_col, upd_ptr,
-     upd_pos) = tk
-    S, A = R.shape
+    offs, toff = tk[13], tk[14]
+    K, A, S = toff.shape
+    W = (Vp.shape[0] - S) // 2
+    for s in range(S):
+        Vp[W + s] = V[s]
+    contT[:] = 0.0
+    for oi in range(K):
+        Vo = Vp[W + offs[oi]: W + offs[oi] + S]
+        for a in range(A):
+            row = toff[oi, a]
+            out = contT[a]
+            for s in range(S):
+                out[s] += row[s] * Vo[s]
+
+
+@nb.njit(cache=True, nogil=True)
+def band_halfwidth(tk):  # type: ignore[no-untyped-def]
+    offs = tk[13]
+    W = 0
+    for o in offs:
+        W = max(W, abs(o))
+    return W
+
+
+@nb.njit(cache=True, nogil=True)
+def lu_factor(tk, lu):  # type: ignore[no-untyped-def]
+    """Factor the packed matrix in ``lu`` in place (no pivoting); L's multipliers are kept."""
+    diag, k_ptr, l_pos, u_ptr, u_pos, upd_ptr, upd_pos = (tk[4], tk[5], tk[6], tk[8], tk[9],
+                                                         tk[11], tk[12])
+    S = diag.shape[0]
+    for k in range(S):
+        inv = 1.0 / lu[diag[k]]
+        u0 = u_ptr[k]
+        nu = u_ptr[k + 1] - u0
+        for t in range(k_ptr[k], k_ptr[k + 1]):
+            lik = lu[l_pos[t]]
+            if lik != 0.0:
+                lik *= inv
+                lu[l_pos[t]] = lik
+                p0 = upd_ptr[t]
+                for q in range(nu):
+                    lu[upd_pos[p0 + q]] -= lik * lu[u_pos[u0 + q]]
+
+
+@nb.njit(cache=True, nogil=True)
+def lu_solve(tk, lu, b, x):  # type: ignore[no-untyped-def]
+    """Solve with the factors of :func:`lu_factor`; ``b`` is overwritten, ``x`` receives the solution."""
+    diag, k_ptr, l_pos, l_row, u_ptr, u_pos, u_col = (tk[4], tk[5], tk[6], tk[7], tk[8], tk[9],
+                                                     tk[10])
+    S = diag.shape[0]
+    for k in range(S):
+        bk = b[k]
+        if bk != 0.0:
+            for t in range(k_ptr[k], k_ptr[k + 1]):
+                b[l_row[t]] -= lu[l_pos[t]] * bk
+    for k in range(S - 1, -1, -1):
+        acc = b[k]
+        for q in range(u_ptr[k], u_ptr[k + 1]):
+            acc -= lu[u_pos[q]] * x[u_col[q]]
+        x[k] = acc / lu[diag[k]]
+
+
+@nb.njit(cache=True, nogil=True)
+def mean_factor(tk, gamma, lu_bar):  # type: ignore[no-untyped-def]
+    """LU of ``I - gamma Pbar`` with ``Pbar = mean_a T(., a, .)`` (the initial guess's model)."""
+    prob, ent, diag = tk[1], tk[3], tk[4]
+    S, A, K = prob.shape
+    lu_bar[:] = 0.0
+    for s in range(S):
+        lu_bar[diag[s]] += 1.0
+        for a in range(A):
+            for k in range(K):
+                lu_bar[ent[s, a, k]] -= gamma * prob[s, a, k] / A
+    lu_factor(tk, lu_bar)
+
+
+@nb.njit(cache=True, nogil=True)
+def _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol):  # type: ignore[no-untyped-def]
+    """A near-optimal starting policy for policy iteration.
+
+    V0 solves ``V = max_a R + gamma Pbar V`` (one solve with the prebuilt ``lu_bar``), then
+    ``sweeps`` Gauss-Seidel Bellman passes, alternating direction, each with the self-loop
+    eliminated (for fixed neighbours, ``V(s) = max_a (R + gamma sum_{s' != s} T V) /
+    (1 - gamma T(s, a, s))`` is the exact fixed point at s), whose argmax is the policy.
+    With ``sweeps = 0`` the policy is myopic, argmax_a R(s, a).
+    """
+    nxt, prob, self_prob = tk[0], tk[1], tk[2]
+    S, A, K = nxt.shape
     for s in range(S):
         best = 0
         for a in range(1, A):
             if R[s, a] > R[s, best]:
                 best = a
         pol[s] = best
+        rhs[s] = R[s, best]
+    if sweeps <= 0:
+        return
+    lu_solve(tk, lu_bar, rhs, V)
+    for sweep in range(sweeps):
+        for step in range(S):
+            s = step if sweep % 2 == 0 else S - 1 - step
+            best_v = -np.inf
+            best_a = 0
+            vs = V[s]
+            for a in range(A):
+                acc = 0.0
+                for k in range(K):
+                    acc += prob[s, a, k] * V[nxt[s, a, k]]
+                p = self_prob[s, a]
+                v = (R[s, a] + gamma * (acc - p * vs)) / (1.0 - gamma * p)
+                if v > best_v:
+                    best_v = v
+                    best_a = a
+            V[s] = best_v
+            pol[s] = best_a
+
+
+@nb.njit(cache=True, nogil=True)
+def policy_iteration_kernel(tk, R, gamma, lu_bar, sweeps, Q, V, cont, lu, rhs, pol):  # type: ignore[no-untyped-def]
+    """Howard's policy iteration with exact sparse-LU policy evaluation; fills Q, V, pol.
+
+    Starts from :func:`_initial_policy`.  ``cont`` receives ``sum_s' T V*`` (so ``Q = R +
+    gamma cont``); ``lu`` (lu_nnz,) and ``rhs`` (S,) are workspace.  Returns the number of
+    policy evaluations (-1 if MAX_PI_ITER was reached).
+    """
+    nxt, prob, ent, diag = tk[0], tk[1], tk[3], tk[4]
+    S, A, K = nxt.shape
+    Vp = np.zeros(S + 2 * band_halfwidth(tk))
+    contT = np.empty((A, S))
+    _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol)
     for it in range(1, MAX_PI_ITER + 1):
-        # I - gamma P_pi on the fixed pattern, right-hand side R_pi
-        lu[:] = 0.0
+        lu[:] = 0.0  # I - gamma P_pi on the fixed pattern, right-hand side R_pi
         for s in range(S):
+            a = pol[s]
             lu[diag[s]] += 1.0
-            r = s * A + pol[s]
-            for e in range(indptr[r], indptr[r + 1]):
-                lu[ent[e]] -= gamma * data[e]
-            rhs[s] = R[s, pol[s]]
-        # LU (no pivoting) with forward elimination of rhs
-        for k in range(S):
-            inv = 1.0 / lu[diag[k]]
-            u0 = u_ptr[k]
-            nu = u_ptr[k + 1] - u0
-            for t in range(k_ptr[k], k_ptr[k + 1]):
-                lik = lu[l_pos[t]]
-                if lik != 0.0:
-                    lik *= inv
-                    p0 = upd_ptr[t]
-                    for q in range(nu):
-                        lu[upd_pos[p0 + q]] -= lik * lu[u_pos[u0 + q]]
-                    rhs[l_row[t]] -= lik * rhs[k]
-        for k in range(S - 1, -1, -1):
-            acc = rhs[k]
-            for q in range(u_ptr[k], u_ptr[k + 1]):
-                acc -= lu[u_pos[q]] * V[u_col[q]]
-            V[k] = acc / lu[diag[k]]
-        # greedy improvement
+            for k in range(K):
+                lu[ent[s, a, k]] -= gamma * prob[s, a, k]
+            rhs[s] = R[s, a]
+        lu_factor(tk, lu)
+        lu_solve(tk, lu, rhs, V)
+        expected_next_t(tk, V, Vp, contT)
         changed = False
-        for s in range(S):
+        for s in range(S):  # greedy improvement
             best_q = -np.inf
             best_a = 0
             for a in range(A):
-                r = s * A + a
-                acc = 0.0
-                for e in range(indptr[r], indptr[r + 1]):
-                    acc += data[e] * V[indices[e]]
+                acc = contT[a, s]
                 cont[s, a] = acc
                 q = R[s, a] + gamma * acc
                 Q[s, a] = q
@@ -270,17 +381,20 @@ def policy_iteration_kernel(tk, R, gamma, Q, V, cont, lu, rhs, pol):  # type: ig
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def _q_exact_batch(tk, R, gamma, lu_nnz):  # type: ignore[no-untyped-def]
+def _q_exact_batch(tk, R, gamma, lu_nnz, sweeps):  # type: ignore[no-untyped-def]
     B, S, A = R.shape
     Q = np.empty((B, S, A))
     V = np.empty((B, S))
     pol = np.empty((B, S), dtype=np.int64)
     its = np.empty(B, dtype=np.int64)
+    lu_bar = np.empty(lu_nnz)
+    mean_factor(tk, gamma, lu_bar)
     for b in nb.prange(B):
         cont = np.empty((S, A))
         lu = np.empty(lu_nnz)
         rhs = np.empty(S)
-        its[b] = policy_iteration_kernel(tk, R[b], gamma, Q[b], V[b], cont, lu, rhs, pol[b])
+        its[b] = policy_iteration_kernel(tk, R[b], gamma, lu_bar, sweeps, Q[b], V[b], cont, lu,
+                                         rhs, pol[b])
     return Q, V, pol, its
 
 
@@ -344,7 +458,8 @@ def _check_gamma(gamma: float) -> float:
     return gamma
 
 
-def solve_exact_batch(T: np.ndarray | SparseT, R: np.ndarray, gamma: float = 0.99
+def solve_exact_batch(T: np.ndarray | SparseT, R: np.ndarray, gamma: float = 0.99, *,
+                      sweeps: int | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Optimal (V, Q, greedy policy, policy evaluations) for a batch of rewards (B, S, A).
 
@@ -352,7 +467,8 @@ def solve_exact_batch(T: np.ndarray | SparseT, R: np.ndarray, gamma: float = 0.9
     """
     Tc = as_sparse(T)
     R = _check_reward(R, Tc, batched=True)
-    Q, V, pol, its = _q_exact_batch(Tc.kernel_args(), R, _check_gamma(gamma), Tc.lu_nnz)
+    Q, V, pol, its = _q_exact_batch(Tc.kernel_args(), R, _check_gamma(gamma), Tc.lu_nnz,
+                                    int(INIT_SWEEPS if sweeps is None else sweeps))
     if np.any(its < 0):
         raise RuntimeError(f"policy iteration did not converge in {MAX_PI_ITER} evaluations")
     return V, Q, pol, its

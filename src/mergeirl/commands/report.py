@@ -13,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", metavar="RUN", help="run folder")
     parser.add_argument("--dpi", type=int, default=110, help="figure resolution (default 110)")
     parser.add_argument("--merge-section", type=int, default=None, metavar="M",
-                        help="section drawn by gap block (Fig 4.11; default: the middle one)")
+                        help="section drawn by gap block (Fig 4.11; default: the one holding 640 ft)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 

@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default n_states * n_actions)")
     parser.add_argument("--max-sections", type=int, default=8, metavar="K",
                         help="segment: largest number of sections tried (default 8)")
+    parser.add_argument("--segment-min-length", type=float, default=0.0, metavar="FT",
+                        help="segment: shortest section allowed (default 0: no constraint)")
     parser.add_argument("--criterion", choices=("heldout", "bic"), default="heldout",
                         help="segment: how the number of sections is chosen (default heldout)")
     parser.add_argument("--folds", type=int, default=5,
@@ -65,8 +67,9 @@ def format_result(res: dict[str, Any]) -> str:
         out += _table(res["bounds"], res["support"])
     else:
         cfg = res["config"]
-        out.append(f"optimal segmentation ({cfg['criterion']} score, {cfg['n_folds']} vehicle "
-                   f"folds): {len(res['bounds'])} sections")
+        how = (f"held-out score, {cfg['n_folds']} vehicle folds" if cfg["criterion"] == "heldout"
+               else "BIC score")
+        out.append(f"optimal segmentation ({how}): {len(res['bounds'])} sections")
         out += _table(res["bounds"], res["support"])
         out.append(f"  {'K':>2}  {'score':>14}  {'log-lik':>14}  inner bounds")
         for k, v in res["scores"].items():
@@ -86,7 +89,8 @@ def main(args: argparse.Namespace) -> int:
     res = sections_run(run, method=args.method, epsilon=args.epsilon, delta=args.delta,
                        unseen=args.unseen, min_length_ft=args.min_length,
                        min_support=args.min_support, max_sections=args.max_sections,
-                       criterion=args.criterion, n_folds=args.folds, seed=args.seed,
+                       criterion=args.criterion, n_folds=args.folds,
+                       segment_min_length_ft=args.segment_min_length, seed=args.seed,
                        progress=not args.quiet)
     print(format_result(res))
     print(run / SECTIONS_JSON)

@@ -91,14 +91,16 @@ def _dask_client(workers: int | None, scheduler: str | None) -> tuple[Any, Any]:
 def map_blocks(fn: Callable[[int], T], n: int, *, workers: int | None = None,
                scheduler: str | None = None, threads: int = 1, progress: bool | str = True,
                desc: str = "", unit: str = "it", sizes: Sequence[float] | None = None,
-               start: int = 0, in_flight: int | None = None) -> Iterator[tuple[int, T]]:
+               start: int = 0, in_flight: int | None = None, initial: float = 0.0
+               ) -> Iterator[tuple[int, T]]:
     """Yield ``(i, fn(i))`` for ``i = start, ..., n - 1``, in that order (see module doc).
 
     ``workers``: number of local Dask worker processes (None or 1: in-process);
     ``scheduler``: address of a running Dask scheduler (takes precedence); ``threads``: threads
     for the in-process backend; ``progress``: show a bar (a string is its label);
     ``sizes[i]``: weight of piece i in the bar (default 1); ``in_flight``: pieces submitted
-    ahead (default twice the parallelism).  Errors raised by ``fn`` are raised here.
+    ahead (default twice the parallelism); ``initial``: work already done before this call,
+    shown in the bar (a resumed run).  Errors raised by ``fn`` are raised here.
     Closing the iterator early (break, exception, Ctrl-C) cancels what is still pending and
     shuts the backend down.
     """
@@ -109,8 +111,8 @@ def map_blocks(fn: Callable[[int], T], n: int, *, workers: int | None = None,
     if threads < 1:
         raise ValueError(f"map_blocks: threads must be at least 1, got {threads}")
     weight = (lambda i: float(sizes[i])) if sizes is not None else (lambda i: 1.0)
-    total = sum(weight(i) for i in range(n))
-    done = sum(weight(i) for i in range(start))
+    total = initial + sum(weight(i) for i in range(n))
+    done = initial + sum(weight(i) for i in range(start))
     bar = _bar(progress, desc, unit, total, done)
     use_dask = bool(scheduler) or (workers is not None and workers > 1)
     try:

@@ -46,7 +46,14 @@ from mergeirl.inference.backends import available_cores, backend_name, map_block
 from mergeirl.inference.proposals import PROPOSALS, Proposal, make_proposal
 from mergeirl.mdp import MDP
 from mergeirl.model import TINY, Prior, log_c_free_policy
-from mergeirl.solve import SparseT, policy_iteration_kernel, q_exact_batch, softmax_policy
+from mergeirl.solve import (
+    INIT_SWEEPS,
+    SparseT,
+    mean_factor,
+    policy_iteration_kernel,
+    q_exact_batch,
+    softmax_policy,
+)
 
 KERNEL_VERSION = 1  # bump when the kernel's numbers change (invalidates checkpoints)
 DEFAULT_BLOCK = 1024
@@ -66,10 +73,8 @@ class LowESSWarning(UserWarning):
 
 
 @nb.njit(cache=True, nogil=True)
-def _gamma_ge1(rng, a):  # type: ignore[no-untyped-def]
-    """Gamma(a, 1) for a >= 1: Marsaglia & Tsang (2000), squeeze then log test."""
-    d = a - 1.0 / 3.0
-    cc = 1.0 / math.sqrt(9.0 * d)
+def _gamma_mt(rng, d, cc):  # type: ignore[no-untyped-def]
+    """Gamma(d + 1/3, 1) with ``cc = 1 / sqrt(9 d)``: Marsaglia & Tsang (2000), shape >= 1."""
     while True:
         x = rng.standard_normal()
         v = 1.0 + cc * x
@@ -85,8 +90,53 @@ def _gamma_ge1(rng, a):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, nogil=True)
-def _dirichlet_row(rng, alpha, extra, rho, logrho, need_log):  # type: ignore[no-untyped-def]
-    """rho ~ Dir(alpha + extra) in log space: G(a) = G(a + 1) exp(-E / a) for a < 1.
+def _gamma_ge1(rng, a):  # type: ignore[no-untyped-def]
+    """Gamma(a, 1) for a >= 1."""
+    d = a - 1.0 / 3.0
+    return _gamma_mt(rng, d, 1.0 / math.sqrt(9.0 * d))
+
+
+@nb.njit(cache=True, nogil=True)
+def _dirichlet_sym(rng, alpha, rho, tbuf):  # type: ignore[no-untyped-def]
+    """rho ~ Dir(alpha 1) (the prior's rows), in log space as :func:`_dirichlet_row`.
+
+    The Marsaglia-Tsang constants are shared by the row's components (one shape); ``tbuf``
+    (A,) is workspace.
+    """
+    A = rho.shape[0]
+    boost = alpha < 1.0
+    d = (alpha + 1.0 if boost else alpha) - 1.0 / 3.0
+    cc = 1.0 / math.sqrt(9.0 * d)
+    inv = 1.0 / alpha
+    tmin = np.inf
+    for j in range(A):
+        g = _gamma_mt(rng, d, cc)
+        t = rng.standard_exponential() * inv if boost else 0.0
+        rho[j] = g
+        tbuf[j] = t
+        if t < tmin:
+            tmin = t
+    tot = 0.0
+    for j in range(A):
+        x = rho[j] * math.exp(tmin - tbuf[j])
+        rho[j] = x
+        tot += x
+    inv_tot = 1.0 / tot
+    for j in range(A):
+        rho[j] *= inv_tot
+
+
+@nb.njit(cache=True, nogil=True)
+def _gamma(rng, a):  # type: ignore[no-untyped-def]
+    """Gamma(a, 1) for any a > 0 (boost a < 1: G(a) = G(a + 1) U^(1/a))."""
+    if a >= 1.0:
+        return _gamma_ge1(rng, a)
+    return _gamma_ge1(rng, a + 1.0) * math.exp(-rng.standard_exponential() / a)
+
+
+@nb.njit(cache=True, nogil=True)
+def _dirichlet_row(rng, alpha, mult, add, rho, logrho, need_log):  # type: ignore[no-untyped-def]
+    """rho ~ Dir(alpha mult + add) in log space: G(a) = G(a + 1) exp(-E / a) for a < 1.
 
     ``rho`` is normalised without a log: rho_j = G_j exp(-(t_j - min t)) / sum, so nothing
     underflows to NaN; ``logrho`` (exact) is filled when ``need_log``.
@@ -94,7 +144,7 @@ def _dirichlet_row(rng, alpha, extra, rho, logrho, need_log):  # type: ignore[no
     A = rho.shape[0]
     tmin = np.inf
     for j in range(A):
-        a = alpha + extra[j]
+        a = alpha * mult[j] + add[j]
         if a >= 1.0:
             g = _gamma_ge1(rng, a)
             t = 0.0
@@ -121,6 +171,18 @@ def _dirichlet_row(rng, alpha, extra, rho, logrho, need_log):  # type: ignore[no
 
 
 @nb.njit(cache=True, nogil=True)
+def _log_dirichlet(alpha, mult, add, logrho):  # type: ignore[no-untyped-def]
+    """log Dir(x; alpha mult + add) from log x."""
+    tot = 0.0
+    out = 0.0
+    for j in range(logrho.shape[0]):
+        a = alpha * mult[j] + add[j]
+        tot += a
+        out += (a - 1.0) * logrho[j] - math.lgamma(a)
+    return out + math.lgamma(tot)
+
+
+@nb.njit(cache=True, nogil=True)
 def _logaddexp(x, y):  # type: ignore[no-untyped-def]
     if x == -np.inf:
         return y
@@ -131,10 +193,64 @@ def _logaddexp(x, y):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, nogil=True)
+def _c_laplace(Q, m, obs_ptr, obs_s, obs_a, obs_w, ost_ptr, ost_s, ost_w, c_lo, c_hi):  # type: ignore[no-untyped-def]
+    """Maximiser c^ of the task's log-likelihood in c given Q, and minus its curvature there.
+
+    f(c) = sum_e w_e c Q[s_e, a_e] - sum_s W_s log sum_a exp(c Q[s, a]) is concave in c;
+    Newton's method from c = 1, kept inside [c_lo, c_hi].
+    """
+    A = Q.shape[1]
+    g0 = 0.0
+    for e in range(obs_ptr[m], obs_ptr[m + 1]):
+        g0 += obs_w[e] * Q[obs_s[e], obs_a[e]]
+    c = 1.0
+    h = 0.0
+    for _ in range(50):
+        g = g0
+        h = 0.0
+        for t in range(ost_ptr[m], ost_ptr[m + 1]):
+            s = ost_s[t]
+            zmax = -np.inf
+            for a in range(A):
+                zmax = max(zmax, c * Q[s, a])
+            z0 = 0.0
+            z1 = 0.0
+            z2 = 0.0
+            for a in range(A):
+                ez = math.exp(c * Q[s, a] - zmax)
+                z0 += ez
+                z1 += ez * Q[s, a]
+                z2 += ez * Q[s, a] * Q[s, a]
+            mean = z1 / z0
+            var = max(z2 / z0 - mean * mean, 0.0)
+            g -= ost_w[t] * mean
+            h += ost_w[t] * var
+        if h <= 0.0:
+            return c, 0.0
+        step = g / h
+        c_new = c + step
+        if c_new <= c_lo:
+            c_new = max(0.5 * c, c_lo)
+        elif c_new >= c_hi:
+            c_new = min(2.0 * c, c_hi)
+        if abs(c_new - c) <= 1e-8 * c:
+            c = c_new
+            break
+        c = c_new
+    return c, h
+
+
+@nb.njit(cache=True, nogil=True)
+def _log_gamma_pdf(x, k, theta):  # type: ignore[no-untyped-def]
+    return -math.lgamma(k) - k * math.log(theta) + (k - 1.0) * math.log(x) - x / theta
+
+
+@nb.njit(cache=True, nogil=True)
 def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, obs_s, obs_a,
-              obs_w, use_data, extra, has_extra, c_shape, c_scale, mix, c_free, top_k):  # type: ignore[no-untyped-def]
+              obs_w, ost_ptr, ost_s, ost_w, use_data, mult, add, has_rows, row_mix, c_cond,
+              c_mix, c_infl, c_free, top_k):  # type: ignore[no-untyped-def]
     """Draw ``n`` samples (global indices start..start+n-1) and return their statistics."""
-    M, S, A = extra.shape
+    M, S, A = mult.shape
     mx = -np.inf
     s1 = 0.0
     s2 = 0.0
@@ -158,7 +274,8 @@ def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, ob
     rho = np.empty((M, S, A))
     pi = np.empty((M, S, A))
     logrho = np.empty(A)
-    zero_row = np.zeros(A)
+    ones = np.ones(A)
+    zeros = np.zeros(A)
     Q = np.empty((S, A))
     V = np.empty(S)
     cont = np.empty((S, A))
@@ -166,52 +283,56 @@ def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, ob
     rhs = np.empty(S)
     pol = np.empty(S, dtype=np.int64)
     lnorm = np.empty(S)
-    lp_row = np.empty(S)
-    log_mix = math.log(mix) if mix > 0.0 else -np.inf
-    log_1mix = math.log1p(-mix) if mix < 1.0 else -np.inf
+    lu_bar = np.empty(lu_nnz)
+    mean_factor(tk, gamma, lu_bar)
+    log_rmix = math.log(row_mix) if row_mix > 0.0 else -np.inf
+    log_1rmix = math.log1p(-row_mix) if row_mix < 1.0 else -np.inf
+    log_cmix = math.log(c_mix) if c_mix > 0.0 else -np.inf
+    log_1cmix = math.log1p(-c_mix) if c_mix < 1.0 else -np.inf
 
     for i in range(n):
         beta = max(rng.standard_exponential() / eta_beta, TINY)
         for s in range(S):
             alpha[s] = max(rng.standard_exponential() / eta_alpha, TINY)
         lw = 0.0
-        if use_data:
-            for s in range(S):  # normaliser of the prior's Dir(alpha[s] 1)
-                lp_row[s] = math.lgamma(A * alpha[s]) - A * math.lgamma(alpha[s])
         for m in range(M):
-            if use_data and c_shape[m] > 0.0:
-                k = c_shape[m]
-                th = c_scale[m]
-                if rng.random() < mix:
-                    cm = rng.standard_exponential() / beta
+            for s in range(S):
+                if use_data and has_rows[m, s]:
+                    from_prior = row_mix > 0.0 and rng.random() < row_mix
+                    if from_prior:
+                        _dirichlet_row(rng, alpha[s], ones, zeros, rho[m, s], logrho, True)
+                    else:
+                        _dirichlet_row(rng, alpha[s], mult[m, s], add[m, s], rho[m, s], logrho,
+                                       True)
+                    lp = _log_dirichlet(alpha[s], ones, zeros, logrho)
+                    lq = _log_dirichlet(alpha[s], mult[m, s], add[m, s], logrho)
+                    if row_mix > 0.0:
+                        lq = _logaddexp(log_rmix + lp, log_1rmix + lq)
+                    lw += lp - lq
                 else:
-                    cm = _gamma_ge1(rng, k) * th
-                cm = max(cm, TINY)
-                lp = math.log(beta) - beta * cm
-                ld = -math.lgamma(k) - k * math.log(th) + (k - 1.0) * math.log(cm) - cm / th
-                lw += lp - _logaddexp(log_mix + lp, log_1mix + ld)
+                    _dirichlet_sym(rng, alpha[s], rho[m, s], logrho)
+            policy_iteration_kernel(tk, rho[m], gamma, lu_bar, INIT_SWEEPS, Q, V, cont, lu, rhs,
+                                    pol)
+            cm = 0.0
+            if use_data and c_cond and ost_ptr[m + 1] > ost_ptr[m]:
+                chat, h = _c_laplace(Q, m, obs_ptr, obs_s, obs_a, obs_w, ost_ptr, ost_s, ost_w,
+                                     1e-3, 1e4)
+                if h > 0.0:
+                    k = max(chat * chat * h / c_infl, 1.0)
+                    th = chat / k
+                    if rng.random() < c_mix:
+                        cm = rng.standard_exponential() / beta
+                    else:
+                        cm = _gamma(rng, k) * th
+                    cm = max(cm, TINY)
+                    lp = math.log(beta) - beta * cm
+                    lq = _logaddexp(log_cmix + lp, log_1cmix + _log_gamma_pdf(cm, k, th))
+                    lw += lp - lq
+                else:
+                    cm = rng.standard_exponential() / beta
             else:
                 cm = rng.standard_exponential() / beta
             c[m] = cm
-            for s in range(S):
-                if use_data and has_extra[m, s]:
-                    from_prior = rng.random() < mix
-                    _dirichlet_row(rng, alpha[s], zero_row if from_prior else extra[m, s],
-                                   rho[m, s], logrho, True)
-                    sl = 0.0
-                    tot = 0.0
-                    ld = 0.0
-                    for j in range(A):
-                        aj = alpha[s] + extra[m, s, j]
-                        sl += logrho[j]
-                        tot += aj
-                        ld += (aj - 1.0) * logrho[j] - math.lgamma(aj)
-                    ld += math.lgamma(tot)
-                    lp = lp_row[s] + (alpha[s] - 1.0) * sl
-                    lw += lp - _logaddexp(log_mix + lp, log_1mix + ld)
-                else:
-                    _dirichlet_row(rng, alpha[s], zero_row, rho[m, s], logrho, False)
-            policy_iteration_kernel(tk, rho[m], gamma, Q, V, cont, lu, rhs, pol)
             if c_free:  # Eq 5.2: pi(a|s) proportional to sum_s' T V*
                 for s in range(S):
                     tot = 0.0
@@ -393,6 +514,9 @@ class Job:
     obs_s: np.ndarray
     obs_a: np.ndarray
     obs_w: np.ndarray
+    ost_ptr: np.ndarray
+    ost_s: np.ndarray
+    ost_w: np.ndarray
     proposal: Proposal
     c_free: bool
 
@@ -416,8 +540,8 @@ def run_block(job: Job, b: int) -> Stats:
     p = job.proposal
     out = _lw_block(block_rng(job.seed, b), hi - lo, lo, job.prior.eta_alpha, job.prior.eta_beta,
                     job.prior.gamma, job.tk, job.lu_nnz, job.obs_ptr, job.obs_s, job.obs_a,
-                    job.obs_w, not p.is_prior, p.extra, p.has_extra, p.c_shape, p.c_scale,
-                    p.mix, job.c_free, job.top_k)
+                    job.obs_w, job.ost_ptr, job.ost_s, job.ost_w, not p.is_prior, p.mult, p.add,
+                    p.has_rows, p.row_mix, p.c_cond, p.c_mix, p.c_infl, job.c_free, job.top_k)
     (mx, s1, s2, n_bad, w_rho, w_rho2, w_pi, w_c, w_c2, w_beta, w_alpha, top_lw, top_idx, top_c,
      top_beta, top_alpha, top_rho) = out
     sel = _sort_top(top_lw, top_idx, job.top_k)
@@ -531,13 +655,16 @@ def _finish(st: Stats, T: SparseT, prior: Prior, c_free: bool) -> dict[str, Any]
     }
 
 
-def ess_warning(ess: float, samples: int, max_weight: float) -> str | None:
+def ess_warning(ess: float, samples: int, max_weight: float, proposal: str = "prior"
+                ) -> str | None:
     """The warning text when the effective sample size is below :data:`ESS_WARN`."""
     if ess >= ESS_WARN:
         return None
+    hint = ("try --proposal data, more samples, or --method mcmc" if proposal == "prior"
+            else "try more samples or --method mcmc")
     return (f"likelihood weighting: effective sample size {ess:.2f} of {samples} samples "
             f"(largest normalised weight {max_weight:.3f}): the posterior means rest on a "
-            "handful of samples; try --proposal data or more samples")
+            f"handful of samples; {hint}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -559,9 +686,26 @@ def observations(N: np.ndarray, n_traj: np.ndarray, divide: bool
         aa.append(a)
         ww.append(w)
         ptr.append(ptr[-1] + s.size)
-    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
-    return (np.asarray(ptr, np.int64), cat(ss, np.int64), cat(aa, np.int64),
-            cat(ww, np.float64))
+    return (np.asarray(ptr, np.int64), np.concatenate(ss).astype(np.int64),
+            np.concatenate(aa).astype(np.int64), np.concatenate(ww).astype(np.float64))
+
+
+def observed_states(N: np.ndarray, n_traj: np.ndarray, divide: bool
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per task, the visited states and their total likelihood weight (for the c proposal)."""
+    ptr = [0]
+    ss, ww = [], []
+    for m in range(N.shape[0]):
+        tot = N[m].sum(axis=1)
+        s = np.nonzero(tot)[0]
+        w = tot[s].astype(np.float64)
+        if divide and n_traj[m] > 0:
+            w = w / float(n_traj[m])
+        ss.append(s)
+        ww.append(w)
+        ptr.append(ptr[-1] + s.size)
+    return (np.asarray(ptr, np.int64), np.concatenate(ss).astype(np.int64),
+            np.concatenate(ww).astype(np.float64))
 
 
 def _check_inputs(N: Any, n_traj: Any, S: int, A: int) -> tuple[np.ndarray, np.ndarray]:
@@ -578,13 +722,67 @@ def _check_inputs(N: Any, n_traj: Any, S: int, A: int) -> tuple[np.ndarray, np.n
     return N, n_traj
 
 
+def _as_sparse_mdp(mdp: MDP | np.ndarray | SparseT) -> tuple[SparseT, float | None]:
+    if isinstance(mdp, MDP):
+        return SparseT.from_dense(mdp.T), float(mdp.gamma)
+    return (mdp if isinstance(mdp, SparseT) else SparseT.from_dense(mdp)), None
+
+
+def build_job(N: np.ndarray, n_traj: np.ndarray, T: SparseT, *, samples: int, seed: int,
+              proposal: Proposal, divide: bool, prior: Prior, block_size: int, top_k: int,
+              c_free: bool) -> Job:
+    """The picklable description of a run (counts already checked)."""
+    obs = observations(N, n_traj, divide)
+    ost = observed_states(N, n_traj, divide)
+    return Job(seed=int(seed), samples=int(samples), block_size=int(block_size),
+               top_k=int(top_k), prior=prior, tk=T.kernel_args(), lu_nnz=T.lu_nnz,
+               obs_ptr=obs[0], obs_s=obs[1], obs_a=obs[2], obs_w=obs[3], ost_ptr=ost[0],
+               ost_s=ost[1], ost_w=ost[2], proposal=proposal, c_free=bool(c_free))
+
+
+def run_job(job: Job, *, start_block: int = 0, state: Stats | None = None,
+            workers: int | None = None, scheduler: str | None = None, threads: int = 1,
+            batch_blocks: int = 1, progress: bool | str = False,
+            on_block: Callable[[int, Stats], None] | None = None) -> Stats:
+    """Fold blocks ``start_block, ...`` of a job into ``state`` (strictly in block order).
+
+    ``on_block(blocks_done, state)`` is called after each fold (checkpointing, callbacks);
+    whatever it raises stops the run.
+    """
+    M, S, A = job.proposal.mult.shape
+    state = state if state is not None else Stats.empty(M, S, A, job.top_k)
+    n_blocks = job.n_blocks
+    per = int(batch_blocks)
+    n_items = -(-(n_blocks - start_block) // per)
+
+    def size(i: int) -> int:
+        lo = start_block + i * per
+        return sum(job.block_range(b)[1] - job.block_range(b)[0]
+                   for b in range(lo, min(lo + per, n_blocks)))
+
+    fn = functools.partial(run_batch, job=job, first=start_block, per=per)
+    done = start_block
+    before = sum(job.block_range(b)[1] - job.block_range(b)[0] for b in range(start_block))
+    results = map_blocks(fn, n_items, workers=workers, scheduler=scheduler, threads=threads,
+                         progress=progress, desc="lw", unit="sample",
+                         sizes=[size(i) for i in range(n_items)], initial=before)
+    with closing(results):
+        for _, block_stats in results:
+            for st in block_stats:
+                state = fold(state, st)
+                done += 1
+                if on_block is not None:
+                    on_block(done, state)
+    return state
+
+
 def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, samples: int,
         seed: int = 0, proposal: str = "prior", divide: bool = True, prior: Prior | None = None,
         block_size: int = DEFAULT_BLOCK, batch_blocks: int | None = None,
         workers: int | None = None, scheduler: str | None = None, threads: int | None = None,
         checkpoint: Path | str | None = None, checkpoint_every: float = CHECKPOINT_EVERY,
         restart: bool = False, progress: bool | str = True, c_free: bool = False,
-        top_k: int = DEFAULT_TOP, proposal_options: dict[str, float] | None = None,
+        top_k: int = DEFAULT_TOP, proposal_options: dict[str, Any] | None = None,
         callback: Callable[[int, int], None] | None = None) -> LWResult:
     """Likelihood weighting over ``samples`` draws (Figs 4.4-4.6), streamed (module doc).
 
@@ -604,14 +802,9 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, s
     folded block.
     """
     t0 = time.perf_counter()
-    if isinstance(mdp, MDP):
-        T, gamma = SparseT.from_dense(mdp.T), mdp.gamma
-    else:
-        T, gamma = (mdp if isinstance(mdp, SparseT) else SparseT.from_dense(mdp)), None
+    T, gamma = _as_sparse_mdp(mdp)
     prior = prior if prior is not None else Prior(gamma=gamma if gamma is not None else 0.99)
-    S, A = T.n_states, T.n_actions
-    N, n_traj = _check_inputs(N, n_traj, S, A)
-    M = N.shape[0]
+    N, n_traj = _check_inputs(N, n_traj, T.n_states, T.n_actions)
     if int(samples) < 1:
         raise InputError(f"--samples must be at least 1, got {samples}")
     if int(block_size) < 1:
@@ -620,72 +813,62 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, s
         raise InputError(f"--proposal must be one of {', '.join(PROPOSALS)}, got {proposal!r}")
     if int(top_k) < 1:
         raise InputError(f"top_k must be at least 1, got {top_k}")
-    samples, block_size, seed, top_k = int(samples), int(block_size), int(seed), int(top_k)
-    prop = make_proposal(proposal, N, n_traj, T, prior, divide=divide, **(proposal_options or {}))
-    obs = observations(N, n_traj, divide)
-    job = Job(seed=seed, samples=samples, block_size=block_size, top_k=top_k, prior=prior,
-              tk=T.kernel_args(), lu_nnz=T.lu_nnz, obs_ptr=obs[0], obs_s=obs[1], obs_a=obs[2],
-              obs_w=obs[3], proposal=prop, c_free=bool(c_free))
-    config = {"kernel": KERNEL_VERSION, "samples": samples, "seed": seed,
-              "block_size": block_size, "top_k": top_k, "prior": prior.to_dict(),
+    if batch_blocks is not None and int(batch_blocks) < 1:
+        raise InputError(f"batch_blocks must be at least 1, got {batch_blocks}")
+    prop = make_proposal(proposal, N, n_traj, divide=divide, c_free=bool(c_free),
+                         **(proposal_options or {}))
+    job = build_job(N, n_traj, T, samples=samples, seed=seed, proposal=prop, divide=divide,
+                    prior=prior, block_size=block_size, top_k=top_k, c_free=c_free)
+    config = {"kernel": KERNEL_VERSION, "samples": job.samples, "seed": job.seed,
+              "block_size": job.block_size, "top_k": job.top_k, "prior": prior.to_dict(),
               "divide": bool(divide), "c_free": bool(c_free), "proposal": prop.kind,
-              "proposal_arrays": [prop.extra, prop.has_extra, prop.c_shape, prop.c_scale],
-              "mix": prop.mix, "N": N, "n_traj": n_traj, "T": [T.indptr, T.indices, T.data]}
+              "proposal_arrays": [prop.mult, prop.add, prop.has_rows],
+              "proposal_options": prop.options, "N": N, "n_traj": n_traj,
+              "T": [T.nxt, T.prob]}
     chash = ckpt.config_hash(config)
 
-    state = Stats.empty(M, S, A, top_k)
-    start_block = 0
+    state, start_block = None, 0
     if checkpoint is not None:
         loaded = ckpt.load(checkpoint, chash, restart=restart)
         if loaded is not None:
-            start_block, st = loaded
-            state = Stats.from_state(st)
-    n_blocks = job.n_blocks
+            start_block, saved = loaded
+            state = Stats.from_state(saved)
     in_process = not scheduler and (workers is None or workers <= 1)
-    threads = (threads or available_cores()) if in_process else 1
+    n_threads = (threads or available_cores()) if in_process else 1
     per = int(batch_blocks) if batch_blocks else (1 if in_process else 4)
-    if per < 1:
-        raise InputError(f"batch_blocks must be at least 1, got {batch_blocks}")
-    n_items = -(-(n_blocks - start_block) // per)
-    sizes = [sum(job.block_range(b)[1] - job.block_range(b)[0]
-                 for b in range(start_block + i * per, min(start_block + (i + 1) * per, n_blocks)))
-             for i in range(n_items)]
-    fn = functools.partial(run_batch, job=job, first=start_block, per=per)
+    last = {"done": start_block, "state": state, "saved": time.monotonic()}
 
-    done = start_block
-    last_save = time.monotonic()
+    def on_block(done: int, st: Stats) -> None:
+        last["done"], last["state"] = done, st
+        if callback is not None:
+            callback(done, job.n_blocks)
+        if checkpoint is not None and time.monotonic() - last["saved"] >= checkpoint_every:
+            ckpt.save(checkpoint, chash, done, st.to_state())
+            last["saved"] = time.monotonic()
+
     try:
-        results = map_blocks(fn, n_items, workers=workers, scheduler=scheduler, threads=threads,
-                             progress=progress, desc="lw", unit="sample", sizes=sizes)
-        with closing(results):
-            for _, block_stats in results:
-                for st in block_stats:
-                    state = fold(state, st)
-                    done += 1
-                    if callback is not None:
-                        callback(done, n_blocks)
-                    if checkpoint is not None and time.monotonic() - last_save >= checkpoint_every:
-                        ckpt.save(checkpoint, chash, done, state.to_state())
-                        last_save = time.monotonic()
+        final = run_job(job, start_block=start_block, state=state, workers=workers,
+                        scheduler=scheduler, threads=n_threads, batch_blocks=per,
+                        progress=progress, on_block=on_block)
     except BaseException:
-        if checkpoint is not None and done > start_block:
-            ckpt.save(checkpoint, chash, done, state.to_state())
+        if checkpoint is not None and last["done"] > start_block and last["state"] is not None:
+            ckpt.save(checkpoint, chash, last["done"], last["state"].to_state())
         raise
     seconds = time.perf_counter() - t0
-    out = _finish(state, T, prior, bool(c_free))
+    out = _finish(final, T, prior, bool(c_free))
     if checkpoint is not None:
         ckpt.remove(checkpoint)
-    n_new = state.n - sum(job.block_range(b)[1] - job.block_range(b)[0]
+    n_new = final.n - sum(job.block_range(b)[1] - job.block_range(b)[0]
                           for b in range(start_block))
-    warning = ess_warning(out["ess"], samples, out["max_weight"])
+    warning = ess_warning(out["ess"], job.samples, out["max_weight"], prop.kind)
     if warning:
         warnings.warn(warning, LowESSWarning, stacklevel=2)
-    return LWResult(**out, samples=samples, seed=seed, proposal=prop.to_dict(),
-                    divide=bool(divide), c_free=bool(c_free), block_size=block_size, prior=prior,
-                    n_nonfinite=state.n_bad, seconds=seconds,
+    return LWResult(**out, samples=job.samples, seed=job.seed, proposal=prop.to_dict(),
+                    divide=bool(divide), c_free=bool(c_free), block_size=job.block_size,
+                    prior=prior, n_nonfinite=final.n_bad, seconds=seconds,
                     samples_per_second=n_new / max(seconds, 1e-9),
                     resumed_from_block=start_block,
-                    backend=backend_name(workers, scheduler, threads), warning=warning)
+                    backend=backend_name(workers, scheduler, n_threads), warning=warning)
 
 
 # --------------------------------------------------------------------------------------------
@@ -715,7 +898,7 @@ def lw_run(run: Path | str, *, samples: int = 500_000, seed: int = 0, proposal: 
            divide: bool = True, workers: int | None = None, scheduler: str | None = None,
            progress: bool = True, restart: bool = False, c_free: bool = False,
            block_size: int = DEFAULT_BLOCK, threads: int | None = None,
-           **options: Any) -> dict[str, Any]:
+           checkpoint_every: float = CHECKPOINT_EVERY, **options: Any) -> dict[str, Any]:
     """:func:`fit` on a run folder: writes ``posterior.npz`` and ``summary.json``, returns the summary.
 
     Reads the trajectories, the MDP and the section bounds (the whole road as one task when
@@ -740,7 +923,7 @@ def lw_run(run: Path | str, *, samples: int = 500_000, seed: int = 0, proposal: 
     res = fit(N, n_traj, mdp, samples=samples, seed=seed, proposal=proposal, divide=divide,
               workers=workers, scheduler=scheduler, progress=progress, restart=restart,
               c_free=c_free, block_size=block_size, threads=threads,
-              checkpoint=run / CHECKPOINT_NAME, **options)
+              checkpoint=run / CHECKPOINT_NAME, checkpoint_every=checkpoint_every, **options)
     if res.warning:
         sys.stderr.write(f"warning: {res.warning}\n")
     summary = res.summary()

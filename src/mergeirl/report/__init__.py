@@ -36,13 +36,20 @@ from mergeirl.runfolder import (
     require_run,
 )
 from mergeirl.statespace import StateSpace, thesis
-from mergeirl.tasks import check_bounds, task_counts
+from mergeirl.tasks import check_bounds, section_of, task_counts
 
 __all__ = ["report_run", "EXTERNAL_RESOURCE"]
 
 # What a self-contained page must not hold: a src/href (or CSS url()) that reaches the network.
 EXTERNAL_RESOURCE = re.compile(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:)?//|url\(\s*["']?\s*(?:https?:)?//""",
                                re.IGNORECASE)
+
+
+# What the page shows of extract.json (besides the dropped-frame counts).
+EXTRACT_ROWS = ("rows_read", "lane_rows", "duplicates_dropped", "vehicles", "trajectories",
+                "frames", "states_visited")
+# The middle of the thesis's merge section (Table 3.2: 440-840 ft), drawn by gap block.
+MERGE_Y = 640.0
 
 
 def _npz(path: Path) -> dict[str, np.ndarray]:
@@ -91,6 +98,13 @@ def _runs(run: Path, post: dict[str, np.ndarray] | None) -> list[tuple[str, np.n
     return runs if len(runs) >= 2 else []
 
 
+def merge_section_of(bounds: np.ndarray, y: float = MERGE_Y) -> int:
+    """The section holding road position ``y`` (default the middle of the thesis's merge
+    section, 440-840 ft), else the middle section."""
+    m = int(section_of(np.array([y]), bounds)[0])
+    return m if m >= 0 else len(bounds) // 2
+
+
 def _say(progress: bool, msg: str) -> None:
     if progress:
         sys.stderr.write(msg + "\n")
@@ -100,8 +114,8 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
                progress: bool = True) -> Path:
     """Write ``report.html`` (and the PNGs beside it) for the run folder; return its path.
 
-    ``merge_section`` picks the section drawn by gap block (Fig 4.11); default: the middle
-    one (the thesis's merge task of three).
+    ``merge_section`` picks the section drawn by gap block (Fig 4.11); default: the one
+    holding 640 ft, the middle of the thesis's merge section.
     """
     run = require_run(run)
     t0 = time.perf_counter()
@@ -125,10 +139,16 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
 
     blocks: list[tuple[str, str, str]] = []
 
-    # -- data and sections (Ch. 2-3) --------------------------------------------------------------
-    body = ""
+    # -- data (Ch. 2) -----------------------------------------------------------------------------
     if extract:
-        body += H.key_value_table(extract, skip=("config", "inputs", "mergeirl_version"))
+        rows = [(k, v) for k, v in H.flatten(extract) if k in EXTRACT_ROWS or k.startswith("dropped.")]
+        body = H.table(["quantity", "value"], rows)
+        inputs = (extract.get("config") or {}).get("inputs") or []
+        body += f"<p>Inputs: {H.esc(', '.join(map(str, inputs)) or '?')}</p>"
+        blocks.append(("data", "Data (Ch. 2)", body))
+
+    # -- sections (Ch. 3) -------------------------------------------------------------------------
+    body = ""
     if sections:
         body += _section_tables(sections, bounds)
     else:
@@ -167,7 +187,7 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
                         "fig4_10_policies", "Fig 4.10",
                         "The policy pi_m(a|s) used by predict and evaluate; each row coloured by "
                         "its own min..max (Fig 4.9).")
-            m = (len(bounds) // 2) if merge_section is None else int(merge_section)
+            m = merge_section_of(bounds) if merge_section is None else int(merge_section)
             if not 0 <= m < len(bounds):
                 raise InputError(f"merge_section: {m} is not a section (0..{len(bounds) - 1})")
             label = names[m].replace("\n", " ")
@@ -230,10 +250,16 @@ def _section_tables(sections: dict[str, Any], bounds: np.ndarray) -> str:
     out = ""
     raw = sections.get("raw_bounds")
     if raw:
-        out += H.table(["raw section", "from (ft)", "to (ft)", "length (ft)"],
-                       [(i, lo, hi, hi - lo) for i, (lo, hi) in enumerate(raw)],
-                       caption=f"Table 3.1: sections found by {sections.get('method', '?')} "
-                               "(before adjustment)")
+        raw_support = sections.get("raw_support") or [None] * len(raw)
+        if len(raw_support) != len(raw):
+            raw_support = [None] * len(raw)
+        caption = (f"Table 3.1: {len(raw)} sections found by {sections.get('method', '?')} "
+                   "(before adjustment)")
+        tab = H.table(["raw section", "from (ft)", "to (ft)", "length (ft)", "support"],
+                      [(i, lo, hi, hi - lo, raw_support[i]) for i, (lo, hi) in enumerate(raw)],
+                      caption=caption)
+        # A long raw table would push the figures far down: fold it.
+        out += tab if len(raw) <= 12 else H.details(caption, tab)
     support = sections.get("support") or [None] * len(bounds)
     if isinstance(support, dict):
         support = support.get("pairs") or support.get("frames") or [None] * len(bounds)
@@ -244,6 +270,10 @@ def _section_tables(sections: dict[str, Any], bounds: np.ndarray) -> str:
                    [(names[i].replace("\n", " "), lo, hi, hi - lo, support[i])
                     for i, (lo, hi) in enumerate(bounds.tolist())],
                    caption="Table 3.2: final task sections (after the adjustment rule)")
+    adjust = (sections.get("config") or {}).get("adjust")
+    if isinstance(adjust, dict) and adjust.get("rule"):
+        params = ", ".join(f"{k} = {v}" for k, v in adjust.items() if k != "rule")
+        out += f"<p>Adjustment rule ({H.esc(params)}): {H.esc(adjust['rule'])}.</p>"
     return out
 
 

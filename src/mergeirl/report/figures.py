@@ -60,7 +60,7 @@ def road_profile(y: np.ndarray, vel: np.ndarray, accel: np.ndarray, bounds: np.n
     for ax in (ax_v, ax_a):
         if raw_bounds is not None:
             for x in np.asarray(raw_bounds)[1:, 0]:
-                ax.axvline(x, color="0.5", ls="--", lw=0.8)
+                ax.axvline(x, color="0.5", ls="--", lw=0.6, alpha=0.6)
         for x in np.asarray(bounds)[1:, 0]:
             ax.axvline(x, color="black", lw=1.2)
     ax_v.set_title("Fig 3.4: lane-6 profile along the road (solid: section bounds"
@@ -187,7 +187,8 @@ def counts_log(N: np.ndarray, names: Sequence[str], ss: StateSpace) -> Figure:
         for k in range(1, ss.n_gap):
             ax.axvline(k * ss.n_relvel * ss.n_actions - 0.5, color="0.85", lw=0.5)
     axes[-1].set_xlabel(f"state-action index (state * {ss.n_actions} + action; grey lines: gap blocks)")
-    fig.suptitle("Fig 5.1: state-action counts per section (log scale)", fontsize=10)
-    fig.subplots_adjust(left=0.07, right=0.99, top=1 - 0.5 / fig.get_figheight(),
+    fig.suptitle("Fig 5.1: state-action counts per section (log scale)", fontsize=10,
+                 y=1 - 0.15 / fig.get_figheight(), va="top")
+    fig.subplots_adjust(left=0.07, right=0.99, top=1 - 0.75 / fig.get_figheight(),
                         bottom=0.45 / fig.get_figheight(), hspace=0.45)
     return fig

@@ -80,6 +80,11 @@ def figure(png: bytes, title: str, caption: str, filename: str) -> str:
             "</figcaption></figure>")
 
 
+def details(summary: str, body: str) -> str:
+    """A folded block (open it with a click)."""
+    return f"<details><summary>{esc(summary)}</summary>{body}</details>"
+
+
 def note(text: str) -> str:
     return f'<p class="note">{esc(text)}</p>'
 

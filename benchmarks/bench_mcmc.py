@@ -1,0 +1,105 @@
+"""Issue 5 benchmark: does the sampler recover and converge where likelihood weighting cannot?
+
+Simulates thesis-size data with known per-section policies (and a single-policy road),
+extracts it, and prints JSON with, per section, the visit-weighted mean Hellinger distance
+to the true policy of: the NUTS posterior mean policy (two seeds), likelihood weighting
+with the thesis's 500,000 prior samples, and the per-state empirical frequencies; the
+sampler's split R-hat / ESS over policy entries of states visited >= 100 times; the
+distance between the two seeds' posterior means; and the held-out model comparison on
+3-section and on single-policy data.
+
+    .venv/bin/python benchmarks/bench_mcmc.py [--quick] > mcmc.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def weighted_hellinger(policy, truth, N):
+    from mergeirl.evaluate import hellinger
+
+    w = N.sum(axis=2)
+    h = hellinger(policy, truth)
+    return ((h * w).sum(axis=1) / np.maximum(w.sum(axis=1), 1)).tolist()
+
+
+def prepare(tmp: Path, name: str, seed: int, single: bool):
+    from mergeirl import runfolder as rf
+    from mergeirl.evaluate import load_truth
+    from mergeirl.extract import extract_run
+    from mergeirl.simulate import simulate_to_dir
+    from mergeirl.tasks import task_counts
+
+    paths = simulate_to_dir(tmp / f"{name}-data", seed=seed, single_policy=single)
+    run = tmp / name
+    extract_run([paths["trajectories"]], run, progress=False)
+    truth = load_truth(paths["truth"])
+    traj, mdp = rf.load_trajectories(run), rf.load_mdp(run)
+    N, n_traj = task_counts(traj, truth["bounds"], mdp.n_states, mdp.n_actions)
+    return traj, mdp, truth, N, n_traj
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer draws, no LW (a smoke run)")
+    ap.add_argument("--lw-samples", type=int, default=500_000)
+    ap.add_argument("--chains", type=int, default=2)
+    ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--draws", type=int, default=150)
+    args = ap.parse_args()
+    from mergeirl.evaluate import empirical_policy
+    from mergeirl.inference import lw, mcmc
+
+    out: dict = {"command": " ".join(["benchmarks/bench_mcmc.py", *sys.argv[1:]])}
+    kw = dict(chains=args.chains, warmup=args.warmup, draws=args.draws, progress=False)
+    if args.quick:
+        kw.update(warmup=60, draws=40)
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        traj, mdp, truth, N, n_traj = prepare(tmp, "three", 0, False)
+        out["frames_per_task"] = N.sum(axis=(1, 2)).astype(int).tolist()
+        runs = {}
+        for seed in (0, 1):
+            t0 = time.perf_counter()
+            res = mcmc.fit(N, n_traj, mdp, seed=seed, **kw)
+            runs[seed] = res
+            out[f"mcmc_seed{seed}"] = {
+                "seconds": time.perf_counter() - t0,
+                "hellinger_to_truth": weighted_hellinger(res.policy_mean, truth["policies"], N),
+                "diagnostics": res.diagnostics,
+                "accept_prob": res.accept_prob.tolist(), "step_size": res.step_size.tolist(),
+                "num_steps_mean": res.num_steps_mean.tolist(), "c_mean": res.c_mean.tolist(),
+            }
+        out["mcmc_seed_agreement_hellinger"] = weighted_hellinger(
+            runs[0].policy_mean, runs[1].policy_mean, N)
+        out["empirical_hellinger_to_truth"] = weighted_hellinger(
+            empirical_policy(N, smoothing=0.0 + 1e-9), truth["policies"], N)
+        divided = mcmc.fit(N, n_traj, mdp, seed=0, divide=True, **kw)
+        out["mcmc_divided_hellinger_to_truth"] = weighted_hellinger(
+            divided.policy_mean, truth["policies"], N)
+        if not args.quick:
+            t0 = time.perf_counter()
+            r = lw.fit(N, n_traj, mdp, samples=args.lw_samples, seed=0, progress=False)
+            out["lw"] = {"samples": args.lw_samples, "seconds": time.perf_counter() - t0,
+                         "ess": r.ess, "max_weight": r.max_weight,
+                         "hellinger_to_truth_policy": weighted_hellinger(r.policy, truth["policies"], N),
+                         "hellinger_to_truth_policy_mean": weighted_hellinger(r.policy_mean, truth["policies"], N)}
+        t0 = time.perf_counter()
+        out["model_comparison_three"] = mcmc.compare_sections(traj, mdp, progress=False)
+        out["model_comparison_three"]["seconds"] = time.perf_counter() - t0
+        traj1, mdp1, _, _, _ = prepare(tmp, "single", 0, True)
+        out["model_comparison_single"] = mcmc.compare_sections(traj1, mdp1, progress=False)
+    print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

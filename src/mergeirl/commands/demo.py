@@ -1,0 +1,33 @@
+"""``mergeirl demo [--run DIR]``: simulate the default data, run every stage, print the report."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "simulate three-section traffic with known rewards and run the whole pipeline on it"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run", metavar="DIR", default="runs/demo",
+                        help="run folder (default runs/demo); the data go to DIR/data")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the simulation and every stage (default 0)")
+    parser.add_argument("--method", choices=("mcmc", "lw"), default=None,
+                        help="inference method (default mcmc, the sampler that converges)")
+    parser.add_argument("--vehicles", type=int, default=None, metavar="N",
+                        help="simulated lane-6 vehicles (default: the simulator's)")
+    parser.add_argument("--config", metavar="FILE", default=None, help="TOML config")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def main(args: argparse.Namespace) -> int:
+    from mergeirl.config import load_config
+    from mergeirl.errors import InputError
+    from mergeirl.pipeline import demo
+
+    if args.vehicles is not None and args.vehicles < 2:
+        raise InputError(f"--vehicles: need at least 2, got {args.vehicles}")
+    report = demo(args.run, seed=args.seed, method=args.method, n_vehicles=args.vehicles,
+                  config=load_config(args.config), progress=not args.quiet)
+    print(report)
+    return 0

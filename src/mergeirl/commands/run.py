@@ -1,0 +1,34 @@
+"""``mergeirl run INPUT... --run DIR``: extract, sections, infer, evaluate and report in one go."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "run every stage on NGSIM files with one TOML config (defaults: the thesis's)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="NGSIM native text or combined csv files")
+    parser.add_argument("--run", required=True, metavar="DIR", help="run folder to write")
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="TOML config ([extract], [sections], [infer], [evaluate], [report]); "
+                             "the resolved one is written to DIR/config.toml")
+    parser.add_argument("--method", choices=("mcmc", "lw"), default=None,
+                        help="inference method (default: the config's, mcmc)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of every stage (default 0)")
+    parser.add_argument("--truth", metavar="FILE", default=None,
+                        help="truth.json of simulated data, for the evaluation")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def main(args: argparse.Namespace) -> int:
+    from mergeirl.config import load_config, set_seed
+    from mergeirl.pipeline import run_pipeline
+
+    cfg = load_config(args.config, {"infer.method": args.method, "evaluate.truth": args.truth})
+    if args.seed is not None:
+        set_seed(cfg, args.seed)
+    out = run_pipeline(args.inputs, args.run, cfg, progress=not args.quiet)
+    print(out["report"])
+    return 0

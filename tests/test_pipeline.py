@@ -1,0 +1,179 @@
+"""The config (thesis defaults, validation, TOML round trip) and the run / demo commands."""
+
+from __future__ import annotations
+
+import tomllib
+
+import pytest
+
+from mergeirl.cli import main as cli_main
+from mergeirl.config import (
+    DEFAULTS,
+    infer_options,
+    load_config,
+    set_seed,
+    stage_options,
+    to_toml,
+    write_config,
+)
+from mergeirl.errors import InputError
+
+
+def test_defaults_are_the_thesis_values():
+    cfg = load_config()
+    assert cfg["extract"]["lane"] == 6 and cfg["extract"]["location"] == "i-80"
+    assert cfg["extract"]["statespace"] == "thesis" and cfg["extract"]["n_samples"] == 1000
+    assert cfg["extract"]["gamma"] == 0.99
+    assert cfg["sections"]["method"] == "splitmerge"
+    assert (cfg["sections"]["epsilon"], cfg["sections"]["delta"], cfg["sections"]["atom"]) == (0.2, 0.32, 2.5)
+    assert cfg["infer"]["method"] == "mcmc"
+    assert cfg["infer"]["lw"]["samples"] == 500_000 and cfg["infer"]["lw"]["divide"] is True
+    assert cfg["evaluate"]["fraction"] == 0.2
+    # a fresh copy every time: changing one does not change the defaults
+    cfg["extract"]["lane"] = 5
+    assert load_config()["extract"]["lane"] == 6 and DEFAULTS["extract"]["lane"] == 6
+
+
+def test_defaults_match_the_stage_functions():
+    """The config repeats the stages' own defaults (a change in one must show up here)."""
+    import inspect
+
+    from mergeirl.evaluate import evaluate_run
+    from mergeirl.extract import extract_run
+    from mergeirl.inference import lw, mcmc
+    from mergeirl.sections import sections_run
+
+    cfg = load_config()
+    checks = [(extract_run, stage_options(cfg, "extract")),
+              (sections_run, stage_options(cfg, "sections")),
+              (lw.lw_run, infer_options(cfg, "lw")[1]),
+              (mcmc.fit, infer_options(cfg, "mcmc")[1]),
+              (mcmc.mcmc_run, infer_options(cfg, "mcmc")[1]),
+              (evaluate_run, {k: v for k, v in stage_options(cfg, "evaluate").items()})]
+    for fn, options in checks:
+        params = inspect.signature(fn).parameters
+        for key, value in options.items():
+            assert key in params, f"{fn.__name__} has no option {key}"
+            assert params[key].default == value, f"{fn.__name__}({key}=...)"
+
+
+def test_file_and_overrides(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('[extract]\nlane = 5\n[infer]\nmethod = "lw"\n[infer.lw]\nsamples = 2000\n'
+                 "[sections]\nepsilon = 1\n")
+    cfg = load_config(p, {"infer.lw.samples": 300, "evaluate.seed": None})
+    assert cfg["extract"]["lane"] == 5 and cfg["infer"]["lw"]["samples"] == 300
+    assert cfg["sections"]["epsilon"] == 1.0 and isinstance(cfg["sections"]["epsilon"], float)
+    assert cfg["evaluate"]["seed"] == 0  # None = not given
+    method, opts = infer_options(cfg)
+    assert method == "lw" and opts["samples"] == 300 and opts["seed"] == 0
+    assert opts["workers"] is None and opts["scheduler"] is None  # unset -> automatic
+    assert stage_options(cfg, "evaluate")["truth"] is None
+    set_seed(cfg, 7)
+    assert {cfg[t]["seed"] for t in ("extract", "sections", "infer", "evaluate")} == {7}
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[extract]\nlanes = 5\n", "extract.lanes"),
+    ("[extrct]\nlane = 5\n", "extrct"),
+    ('[extract]\nlane = "6"\n', "extract.lane"),
+    ("[extract]\nlane = 6.5\n", "extract.lane"),
+    ("[infer.lw]\ndivide = 1\n", "infer.lw.divide"),
+    ('[infer]\nmethod = "magic"\n', "infer.method"),
+    ("[infer]\nlw = 3\n", "infer.lw"),
+    ("[evaluate]\nfraction = 1.0\n", "evaluate.fraction"),
+    ("[sections]\nepsilon = -0.1\n", "sections.epsilon"),
+    ("[extract]\nlane = [6]\n", "extract.lane"),
+    ("lane = 6\n", "lane"),
+    ("[extract\n", "not valid TOML"),
+])
+def test_bad_config_names_the_key(tmp_path, text, key):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(InputError) as exc:
+        load_config(p)
+    msg = str(exc.value)
+    assert key in msg and str(p) in msg and "\n" not in msg
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        load_config(tmp_path / "none.toml")
+
+
+def test_resolved_config_round_trips_through_tomllib(tmp_path):
+    cfg = load_config(None, {"evaluate.truth": 'a "quoted"\\path\n.json', "report.dpi": 90})
+    text = to_toml(cfg)
+    assert tomllib.loads(text) == cfg
+    path = write_config(tmp_path / "config.toml", cfg)
+    assert tomllib.loads(path.read_text()) == cfg
+    assert load_config(path) == cfg  # the written file is itself a valid config
+    assert to_toml({"x": {"f": 1e-20, "g": 3.0, "i": -2, "b": False}}).count("\n") == 5
+
+
+@pytest.mark.parametrize("argv", [
+    ["run"],
+    ["run", "/no/such/file.txt", "--run", "RUN"],
+    ["run", "INPUT", "--run", "RUN", "--config", "/no/such.toml"],
+    ["run", "INPUT", "--run", "RUN", "--config", "BADCFG"],
+    ["run", "INPUT", "--run", "RUN", "--method", "magic"],
+    ["run", "INPUT", "--run", "RUN", "--seed", "x"],
+    ["run", "INPUT", "--run", "FILE"],
+    ["run", "INPUT"],
+    ["demo", "--method", "magic"],
+    ["demo", "--vehicles", "1", "--run", "RUN"],
+    ["demo", "--run", "FILE"],
+    ["demo", "--config", "BADCFG", "--run", "RUN"],
+    ["demo", "--seed", "1.5"],
+])
+def test_run_and_demo_bad_arguments(tmp_path, capsys, argv):
+    (tmp_path / "input.txt").write_text("1 2 3\n")
+    (tmp_path / "bad.toml").write_text("[infer]\nsamples = 3\n")
+    (tmp_path / "afile").write_text("")
+    subst = {"INPUT": tmp_path / "input.txt", "RUN": tmp_path / "run", "BADCFG": tmp_path / "bad.toml",
+             "FILE": tmp_path / "afile"}
+    argv = [str(subst.get(a, a)) for a in argv]
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(cli_main(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "error" in err
+
+
+@pytest.mark.filterwarnings("ignore:likelihood weighting")
+def test_demo_then_run_from_files_to_findings(tmp_path, capsys):
+    """End to end on a small simulation: demo writes every stage's file, the resolved config
+    and the report; `mergeirl run` on the same file with a config reproduces the section
+    bounds (same seeds) and honours the config."""
+    import json
+
+    from mergeirl.pipeline import demo
+
+    cfg = load_config(None, {"infer.lw.samples": 400})
+    report = demo(tmp_path / "demo", seed=3, method="lw", n_vehicles=60, config=cfg, progress=False)
+    run = tmp_path / "demo"
+    assert report == run / "report.html" and report.exists()
+    for name in ("trajectories.parquet", "mdp.npz", "mdp.json", "extract.json", "sections.json",
+                 "posterior.npz", "summary.json", "evaluation.json", "config.toml",
+                 "fig4_10_policies.png", "data/truth.json"):
+        assert (run / name).exists(), name
+    resolved = tomllib.loads((run / "config.toml").read_text())
+    assert resolved["infer"]["method"] == "lw" and resolved["infer"]["lw"]["samples"] == 400
+    assert resolved["extract"]["seed"] == 3 and resolved["evaluate"]["truth"].endswith("truth.json")
+    evaluation = json.loads((run / "evaluation.json").read_text())
+    assert set(evaluation["heldout"]) >= {"model", "uniform", "empirical", "pooled", "truth"}
+    assert evaluation["truth"]["count_difference"] is not None
+
+    cfg_file = tmp_path / "my.toml"
+    cfg_file.write_text('[infer]\nmethod = "lw"\nseed = 3\n[infer.lw]\nsamples = 300\n'
+                        "[extract]\nseed = 3\n[sections]\nseed = 3\n[report]\ndpi = 40\n")
+    again = tmp_path / "again"
+    assert cli_main(["run", str(run / "data" / "trajectories-sim.txt"), "--run", str(again),
+                     "--config", str(cfg_file), "--quiet"]) == 0
+    assert capsys.readouterr().out.strip() == str(again / "report.html")
+    a = json.loads((run / "sections.json").read_text())["bounds"]
+    b = json.loads((again / "sections.json").read_text())["bounds"]
+    assert a == b
+    assert json.loads((again / "summary.json").read_text())["samples"] == 300
+    assert tomllib.loads((again / "config.toml").read_text())["report"]["dpi"] == 40
+    assert json.loads((again / "evaluation.json").read_text())["truth"] is None  # none given
