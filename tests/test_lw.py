@@ -114,7 +114,7 @@ def test_streamed_statistics_equal_the_batch_formulas(T: np.ndarray, data) -> No
     """Keep every sample (top_k = K): weights recomputed in numpy give the same means (Fig 4.4)."""
     N, n_traj = data
     K = 300
-    r = quiet_fit(N, n_traj, T, samples=K, seed=5, block_size=64, top_k=K, threads=2)
+    r = quiet_fit(N, n_traj, T, samples=K, seed=5, block_size=64, top_k=K, threads=2, lazy=False)
     top = r.top
     assert sorted(top["index"].tolist()) == list(range(K))
     S, A = T.shape[0], T.shape[1]
@@ -243,13 +243,34 @@ def test_same_numbers_whatever_batch_size_or_threads(T: np.ndarray, data) -> Non
     assert not np.array_equal(other.reward_mean, ref.reward_mean)
 
 
-def test_same_numbers_on_a_local_dask_cluster(T: np.ndarray, data) -> None:  # type: ignore[no-untyped-def]
+def test_lazy_evaluation_changes_no_number(T: np.ndarray, data) -> None:  # type: ignore[no-untyped-def]
+    """Samples whose weight is already exactly 0.0 skip their remaining solves: same numbers."""
+    N, n_traj = data
+    for divide in (True, False):
+        kw = dict(samples=2000, seed=12, block_size=500, divide=divide, threads=2)
+        lazy = quiet_fit(N, n_traj, T, **kw)
+        full = quiet_fit(N, n_traj, T, lazy=False, **kw)
+        same_numbers(lazy, full)
+        assert full.n_lazy == 0
+        if not divide:  # the full likelihood makes most weights negligible
+            assert lazy.n_lazy > 200
+        assert lazy.summary()["n_lazy"] == lazy.n_lazy
+
+
+def test_same_numbers_on_dask_clusters(T: np.ndarray, data) -> None:  # type: ignore[no-untyped-def]
     N, n_traj = data
     kw = dict(samples=1500, seed=8, block_size=200)
     ref = quiet_fit(N, n_traj, T, threads=1, **kw)
     r = quiet_fit(N, n_traj, T, workers=2, batch_blocks=2, **kw)
     same_numbers(ref, r)
     assert r.backend == "dask-local:2"
+    # --scheduler ADDRESS: a cluster that is already running
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        r2 = quiet_fit(N, n_traj, T, scheduler=cluster.scheduler_address, batch_blocks=3, **kw)
+    same_numbers(ref, r2)
 
 
 class Stop(Exception):
@@ -372,6 +393,10 @@ def test_c_free_policy_of_eq_5_2(T: np.ndarray, data) -> None:  # type: ignore[n
 
 def test_argument_checks(T: np.ndarray, data) -> None:  # type: ignore[no-untyped-def]
     N, n_traj = data
+    tiny = quiet_fit(N, n_traj, T, samples=3, top_k=5)  # fewer samples than top slots
+    assert np.all(np.diff(tiny.top["log_weight"]) <= 0)  # heaviest first
+    assert sorted(tiny.top["index"].tolist()) == [0, 1, 2]
+    json.dumps(tiny.summary(), allow_nan=False)
     for bad in ({"samples": 0}, {"samples": 10, "block_size": 0},
                 {"samples": 10, "proposal": "magic"}, {"samples": 10, "top_k": 0}):
         with pytest.raises(InputError):
@@ -415,13 +440,19 @@ def test_cli_writes_posterior_and_summary(ss: StateSpace, T: np.ndarray, tmp_pat
     # with sections.json: one task per section; the data proposal; the full likelihood
     run2 = write_run(tmp_path / "sections", ss, T, df, bounds=[[0.0, 80.0], [80.0, 200.0]])
     rc = cli.main(["infer", str(run2), "--method", "lw", "--samples", "300", "--proposal", "data",
-                   "--no-divide", "--no-progress"])
+                   "--no-divide", "--eta-alpha", "2", "--no-progress"])
     assert rc == 0
     with np.load(run2 / POSTERIOR_NPZ) as f:
         assert f["policy"].shape == (2, S, A) and f["c_mean"].shape == (2,)
     s2 = json.loads((run2 / SUMMARY_JSON).read_text())
     assert s2["proposal"] == "data" and s2["divide"] is False and len(s2["n_traj"]) == 2
-    assert s2["options"]["proposal"] == "data"
+    assert s2["options"]["proposal"] == "data" and s2["prior"]["eta_alpha"] == 2.0
+    # the recorded options are fit's keywords: a later stage can refit with them
+    again = quiet_fit(*counts(df, S, A, s2["bounds"]), T, **s2["options"])
+    with np.load(run2 / POSTERIOR_NPZ) as f:
+        assert np.array_equal(again.policy, f["policy"])
+    assert cli.main(["infer", str(run2), "--method", "lw", "--samples", "10", "--eta-beta", "-1",
+                     "--no-progress"]) == 2
 
 
 def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -90,7 +90,7 @@ def test_report_is_self_contained_with_every_figure(tmp_path):
         "accuracy": {"model": 0.4}, "steps": {"model": 900},
         "truth": {"policy_error": {"model": 0.12}, "bound_error_ft": 5.0, "count_difference": 0},
         "split": {"fraction": 0.2, "seed": 0, "train_vehicles": 32, "test_vehicles": 8}})
-    out = report_run(tmp_path, progress=False)
+    out = report_run(tmp_path, dpi=40, progress=False)
     assert out == tmp_path / "report.html"
     html = out.read_text()
     assert not EXTERNAL_RESOURCE.search(html)
@@ -117,7 +117,7 @@ def test_external_resource_pattern_catches_links():
 
 def test_report_notes_what_is_missing(tmp_path):
     synthetic_run(tmp_path, posterior=False, sections=False)
-    html = report_run(tmp_path, progress=False).read_text()
+    html = report_run(tmp_path, dpi=40, progress=False).read_text()
     assert "No posterior.npz" in html and "No evaluation.json" in html
     assert (tmp_path / "fig5_1_counts.png").exists()
     assert (tmp_path / "fig3_4_road_profile.png").exists()  # from trajectories, not sections.json
@@ -126,18 +126,18 @@ def test_report_notes_what_is_missing(tmp_path):
 
 def test_report_without_chains_says_so(tmp_path):
     synthetic_run(tmp_path, chains=False)
-    html = report_run(tmp_path, progress=False).read_text()
+    html = report_run(tmp_path, dpi=40, progress=False).read_text()
     assert "no independent runs to compare" in html
     # extra posteriors count as independent runs
     rng = np.random.default_rng(1)
     io.save_npz(tmp_path / "posterior_seed1.npz", policy=rng.dirichlet(np.ones(7), size=(3, 154)))
-    html = report_run(tmp_path, progress=False).read_text()
+    html = report_run(tmp_path, dpi=40, progress=False).read_text()
     assert "no independent runs to compare" not in html and (tmp_path / "fig4_12_runs.png").exists()
 
 
 def test_report_command(tmp_path, capsys):
     synthetic_run(tmp_path)
-    assert cli_main(["report", str(tmp_path)]) == 0
+    assert cli_main(["report", str(tmp_path), "--dpi", "40", "--quiet"]) == 0
     assert str(tmp_path / "report.html") in capsys.readouterr().out
 
 

@@ -21,6 +21,7 @@ at each visited state, matched by road position) and the section-bound error.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -196,6 +197,9 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     fitter = fitter or _default_fitter
     b = check_bounds(bounds)
     S, A = mdp.n_states, mdp.n_actions
+    if truth is not None and truth["policies"].shape[1:] != (S, A):
+        raise InputError(f"truth policies have {truth['policies'].shape[1:]} states x actions, "
+                         f"the run's MDP has {(S, A)}")
     train, test = heldout_split(traj, fraction, split_seed)
     say = _say if progress else (lambda *_: None)
 
@@ -222,9 +226,6 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     }
     if truth is not None:
         policies["truth"] = (truth["policies"], truth["bounds"])
-        if truth["policies"].shape[1:] != (S, A):
-            raise InputError(f"truth policies have {truth['policies'].shape[1:]} states x actions, "
-                             f"the run's MDP has {(S, A)}")
     scores = {name: score_policy(pol, test, pb) for name, (pol, pb) in policies.items()}
     steps = {sc["steps"] for name, sc in scores.items() if name != "truth"}
     if steps == {0}:
@@ -246,7 +247,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
             "test_vehicle_ids": np.unique(test["vehicle"].to_numpy()).tolist(),
         },
         "method": method,
-        "fit_options": {k: v for k, v in fit_options.items()},
+        "fit_options": dict(fit_options),
         "smoothing": smoothing,
         "bounds": b.tolist(),
         "fits": {
@@ -256,7 +257,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     }
     if truth is not None:
         errs = {name: policy_error(pol, pb, truth["policies"], truth["bounds"], traj)
-                for name, (pol, pb) in policies.items() if name not in ("truth",)}
+                for name, (pol, pb) in policies.items() if name != "truth"}
         gap = None
         h = out["heldout"]
         if np.isfinite(h["truth"]) and h["truth"] != 0:
@@ -270,8 +271,6 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
 
 
 def _say(msg: str) -> None:
-    import sys
-
     sys.stderr.write(msg + "\n")
     sys.stderr.flush()
 

@@ -80,7 +80,8 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
                                                 progress=progress),
                             lambda s: f"{s['vehicles']} vehicles, {s['frames']} car-A frames")
     out["sections"] = _stage(2, "sections", progress,
-                             lambda: sections_run(run, **stage_options(cfg, "sections")),
+                             lambda: sections_run(run, **stage_options(cfg, "sections"),
+                                                  progress=progress),
                              lambda s: "bounds " + ", ".join(f"{lo:g}-{hi:g}" for lo, hi in s["bounds"]))
     out["infer"] = _stage(3, f"infer ({method})", progress,
                           lambda: infer_run(run, method=method, **fit_opts, progress=progress))

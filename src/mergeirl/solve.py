@@ -10,7 +10,7 @@ The shipped path is exact and compiled:
   and the static fill pattern of the LU factors of ``I - gamma P_pi``.  That pattern is the same for every policy pi, because
   ``P_pi``'s nonzeros always lie inside the union over actions of T's nonzeros.
 * :func:`solve_exact` / :func:`q_exact` / :func:`q_exact_batch` run Howard's policy
-  iteration from a near-optimal start (one solve of the action-averaged model, then four
+  iteration from a near-optimal start (one solve of the action-averaged model, then two
   Gauss-Seidel Bellman passes): evaluate the policy exactly with a sparse LU solve (no
   pivoting is needed:
   ``I - gamma P_pi`` is strictly diagonally dominant by rows for gamma < 1, and Gaussian
@@ -40,7 +40,7 @@ import numpy as np
 
 IMPROVE_TOL = 1e-12  # relative gain a state must show to switch action (prevents cycling)
 MAX_PI_ITER = 500
-INIT_SWEEPS = 4  # Gauss-Seidel passes that build the starting policy (0: myopic)
+INIT_SWEEPS = 2  # Gauss-Seidel passes that build the starting policy (0: myopic)
 
 
 def value_iteration(T: np.ndarray, R: np.ndarray, gamma: float = 0.99, eps: float = 0.1,
@@ -296,14 +296,14 @@ def mean_factor(tk, gamma, lu_bar):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, nogil=True)
-def _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol):  # type: ignore[no-untyped-def]
+def _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol, inv):  # type: ignore[no-untyped-def]
     """A near-optimal starting policy for policy iteration.
 
     V0 solves ``V = max_a R + gamma Pbar V`` (one solve with the prebuilt ``lu_bar``), then
     ``sweeps`` Gauss-Seidel Bellman passes, alternating direction, each with the self-loop
     eliminated (for fixed neighbours, ``V(s) = max_a (R + gamma sum_{s' != s} T V) /
     (1 - gamma T(s, a, s))`` is the exact fixed point at s), whose argmax is the policy.
-    With ``sweeps = 0`` the policy is myopic, argmax_a R(s, a).
+    With ``sweeps = 0`` the policy is myopic, argmax_a R(s, a).  ``inv`` (S, A) is workspace.
     """
     nxt, prob, self_prob = tk[0], tk[1], tk[2]
     S, A, K = nxt.shape
@@ -317,6 +317,9 @@ def _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol):  # type: ignore[
     if sweeps <= 0:
         return
     lu_solve(tk, lu_bar, rhs, V)
+    for s in range(S):  # divisions once, not once per sweep
+        for a in range(A):
+            inv[s, a] = 1.0 / (1.0 - gamma * self_prob[s, a])
     for sweep in range(sweeps):
         for step in range(S):
             s = step if sweep % 2 == 0 else S - 1 - step
@@ -327,8 +330,7 @@ def _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol):  # type: ignore[
                 acc = 0.0
                 for k in range(K):
                     acc += prob[s, a, k] * V[nxt[s, a, k]]
-                p = self_prob[s, a]
-                v = (R[s, a] + gamma * (acc - p * vs)) / (1.0 - gamma * p)
+                v = (R[s, a] + gamma * (acc - self_prob[s, a] * vs)) * inv[s, a]
                 if v > best_v:
                     best_v = v
                     best_a = a
@@ -348,7 +350,7 @@ def policy_iteration_kernel(tk, R, gamma, lu_bar, sweeps, Q, V, cont, lu, rhs, p
     S, A, K = nxt.shape
     Vp = np.zeros(S + 2 * band_halfwidth(tk))
     contT = np.empty((A, S))
-    _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol)
+    _initial_policy(tk, R, gamma, lu_bar, sweeps, V, rhs, pol, cont)
     for it in range(1, MAX_PI_ITER + 1):
         lu[:] = 0.0  # I - gamma P_pi on the fixed pattern, right-hand side R_pi
         for s in range(S):

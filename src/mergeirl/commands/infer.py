@@ -48,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="use the full likelihood (default for mcmc)")
     parser.add_argument("--c-free", action="store_true",
                         help="lw: the c-free policy of Eq 5.2 instead of softmax(c Q)")
+    parser.add_argument("--eta-alpha", type=float, default=None, metavar="RATE",
+                        help="lw: rate of the reward hyperprior Exp (default 10, Sec 4.2.4)")
+    parser.add_argument("--eta-beta", type=float, default=None, metavar="RATE",
+                        help="lw: rate of the softmax hyperprior Exp (default 5, Sec 4.2.2)")
     parser.add_argument("--block-size", type=_positive, default=None, metavar="B",
                         help="lw: samples per block (a property of the run; default 1024)")
     parser.add_argument("--workers", type=_positive, default=None, metavar="N",
@@ -103,7 +107,7 @@ def main(args: argparse.Namespace) -> int:
                              block_size=args.block_size or DEFAULT_BLOCK, threads=args.threads,
                              checkpoint_every=(CHECKPOINT_EVERY if args.checkpoint_every is None
                                                else args.checkpoint_every),
-                             **common)
+                             eta_alpha=args.eta_alpha, eta_beta=args.eta_beta, **common)
         else:
             from mergeirl.inference.mcmc import mcmc_run
 

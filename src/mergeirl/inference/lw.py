@@ -15,7 +15,12 @@ rho_m[s, :] ~ Dir(alpha[s] 1) (gammas in log space: exact for tiny alpha); Q_m e
 policy iteration (:mod:`mergeirl.solve`; the thesis's value iteration agrees within its
 eps); log w = sum_m sum_{s,a} N_m[s,a] log softmax(c_m Q_m)(a|s) / n_traj_m (the division is
 Fig 4.5's, optional).  With the ``data`` proposal (:mod:`.proposals`, the thesis's Ch. 5
-"implicit sampling") the replaced parts add ``log p - log q`` to log w.
+"implicit sampling") the replaced parts add ``log p - log q`` to log w.  With the prior
+proposal the tasks are evaluated lazily, the most informative first: a sample whose partial
+log weight is already 750 below the block's running maximum (and below its lightest kept
+sample) has weight exactly 0.0 in double precision whatever its other tasks give
+(log-likelihoods are <= 0), so they are not solved; every number is the same as with
+``lazy=False`` (tests/test_lw.py).
 
 Outputs (Fig 4.4): the weighted means of rho_m and c_m, the thesis's policy
 ``softmax(mean c_m Q(mean rho_m))``, and the posterior mean policy E[pi_m]; diagnostics:
@@ -62,6 +67,7 @@ ESS_WARN = 10.0  # warn when the effective sample size is below this
 CHECKPOINT_NAME = "lw_checkpoint.npz"
 CHECKPOINT_EVERY = 10.0  # seconds between periodic checkpoints
 C2_CAP = 1e300  # c^2 is capped in the second moment so that it stays finite
+LAZY_GAP = 750.0  # exp(-750) is 0.0 in double precision (the smallest subnormal is e^-744.4)
 
 
 class LowESSWarning(UserWarning):
@@ -246,15 +252,56 @@ def _log_gamma_pdf(x, k, theta):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, nogil=True)
+def _task_loglik(Q, cont, cm, pi_m, lnorm, m, obs_ptr, obs_s, obs_a, obs_w, c_free):  # type: ignore[no-untyped-def]
+    """Task m's policy into ``pi_m`` and its (weighted) log-likelihood of the observations.
+
+    Eq 4.2: softmax(c Q), shifted by the row maximum; ``c_free``: Eq 5.2, pi proportional to
+    ``cont = sum_s' T V*``.
+    """
+    S, A = Q.shape
+    ll = 0.0
+    if c_free:
+        for s in range(S):
+            tot = 0.0
+            for a in range(A):
+                tot += cont[s, a]
+            for a in range(A):
+                pi_m[s, a] = cont[s, a] / tot
+            lnorm[s] = math.log(tot)
+        for e in range(obs_ptr[m], obs_ptr[m + 1]):
+            ll += obs_w[e] * (math.log(cont[obs_s[e], obs_a[e]]) - lnorm[obs_s[e]])
+        return ll
+    for s in range(S):
+        zmax = -np.inf
+        for a in range(A):
+            z = cm * Q[s, a]
+            if z > zmax:
+                zmax = z
+        tot = 0.0
+        for a in range(A):
+            ez = math.exp(cm * Q[s, a] - zmax)
+            pi_m[s, a] = ez
+            tot += ez
+        inv = 1.0 / tot
+        for a in range(A):
+            pi_m[s, a] *= inv
+        lnorm[s] = zmax + math.log(tot)
+    for e in range(obs_ptr[m], obs_ptr[m + 1]):
+        ll += obs_w[e] * (cm * Q[obs_s[e], obs_a[e]] - lnorm[obs_s[e]])
+    return ll
+
+
+@nb.njit(cache=True, nogil=True)
 def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, obs_s, obs_a,
               obs_w, ost_ptr, ost_s, ost_w, use_data, mult, add, has_rows, row_mix, c_cond,
-              c_mix, c_infl, c_free, top_k):  # type: ignore[no-untyped-def]
+              c_mix, c_infl, c_free, top_k, order, lazy):  # type: ignore[no-untyped-def]
     """Draw ``n`` samples (global indices start..start+n-1) and return their statistics."""
     M, S, A = mult.shape
     mx = -np.inf
     s1 = 0.0
     s2 = 0.0
     n_bad = 0
+    n_lazy = 0
     w_rho = np.zeros((M, S, A))
     w_rho2 = np.zeros((M, S, A))
     w_pi = np.zeros((M, S, A))
@@ -295,9 +342,37 @@ def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, ob
         for s in range(S):
             alpha[s] = max(rng.standard_exponential() / eta_alpha, TINY)
         lw = 0.0
-        for m in range(M):
+        if not use_data:
+            # Draw every task first (the stream is the same whatever is evaluated), then
+            # evaluate the tasks, most informative first.  Lazy evaluation: once the partial
+            # log weight is 750 below the block's running maximum and below its lightest
+            # top sample, the rest can only lower it (log-likelihoods are <= 0), so its
+            # weight exp(lw - max) is exactly 0.0 in double precision and it can enter no
+            # statistic: the remaining tasks are not solved.  The numbers are bit-identical.
+            for m in range(M):
+                for s in range(S):
+                    _dirichlet_sym(rng, alpha[s], rho[m, s], logrho)
+                c[m] = rng.standard_exponential() / beta
+            skipped = False
+            for t in range(M):
+                m = order[t]
+                policy_iteration_kernel(tk, rho[m], gamma, lu_bar, INIT_SWEEPS, Q, V, cont, lu,
+                                        rhs, pol)
+                lw += _task_loglik(Q, cont, c[m], pi[m], lnorm, m, obs_ptr, obs_s, obs_a, obs_w,
+                                   c_free)
+                if lazy and t < M - 1 and lw < mx - LAZY_GAP:
+                    top_min = top_lw[0]
+                    for q in range(1, top_k):
+                        top_min = min(top_min, top_lw[q])
+                    if lw < top_min:
+                        skipped = True
+                        break
+            if skipped:
+                n_lazy += 1
+                continue
+        for m in range(M if use_data else 0):
             for s in range(S):
-                if use_data and has_rows[m, s]:
+                if has_rows[m, s]:
                     from_prior = row_mix > 0.0 and rng.random() < row_mix
                     if from_prior:
                         _dirichlet_row(rng, alpha[s], ones, zeros, rho[m, s], logrho, True)
@@ -313,56 +388,26 @@ def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, ob
                     _dirichlet_sym(rng, alpha[s], rho[m, s], logrho)
             policy_iteration_kernel(tk, rho[m], gamma, lu_bar, INIT_SWEEPS, Q, V, cont, lu, rhs,
                                     pol)
-            cm = 0.0
-            if use_data and c_cond and ost_ptr[m + 1] > ost_ptr[m]:
+            if c_cond and ost_ptr[m + 1] > ost_ptr[m]:
                 chat, h = _c_laplace(Q, m, obs_ptr, obs_s, obs_a, obs_w, ost_ptr, ost_s, ost_w,
                                      1e-3, 1e4)
-                if h > 0.0:
-                    k = max(chat * chat * h / c_infl, 1.0)
-                    th = chat / k
-                    if rng.random() < c_mix:
-                        cm = rng.standard_exponential() / beta
-                    else:
-                        cm = _gamma(rng, k) * th
-                    cm = max(cm, TINY)
-                    lp = math.log(beta) - beta * cm
-                    lq = _logaddexp(log_cmix + lp, log_1cmix + _log_gamma_pdf(cm, k, th))
-                    lw += lp - lq
-                else:
+            else:
+                chat, h = 1.0, 0.0
+            if h > 0.0:
+                k = max(chat * chat * h / c_infl, 1.0)
+                th = chat / k
+                if rng.random() < c_mix:
                     cm = rng.standard_exponential() / beta
+                else:
+                    cm = _gamma(rng, k) * th
+                cm = max(cm, TINY)
+                lp = math.log(beta) - beta * cm
+                lq = _logaddexp(log_cmix + lp, log_1cmix + _log_gamma_pdf(cm, k, th))
+                lw += lp - lq
             else:
                 cm = rng.standard_exponential() / beta
             c[m] = cm
-            if c_free:  # Eq 5.2: pi(a|s) proportional to sum_s' T V*
-                for s in range(S):
-                    tot = 0.0
-                    for a in range(A):
-                        tot += cont[s, a]
-                    for a in range(A):
-                        pi[m, s, a] = cont[s, a] / tot
-                    lnorm[s] = math.log(tot)
-                ll = 0.0
-                for e in range(obs_ptr[m], obs_ptr[m + 1]):
-                    ll += obs_w[e] * (math.log(cont[obs_s[e], obs_a[e]]) - lnorm[obs_s[e]])
-            else:  # Eq 4.2: softmax(c Q), shifted by the row maximum
-                for s in range(S):
-                    zmax = -np.inf
-                    for a in range(A):
-                        z = cm * Q[s, a]
-                        if z > zmax:
-                            zmax = z
-                    tot = 0.0
-                    for a in range(A):
-                        ez = math.exp(cm * Q[s, a] - zmax)
-                        pi[m, s, a] = ez
-                        tot += ez
-                    for a in range(A):
-                        pi[m, s, a] /= tot
-                    lnorm[s] = zmax + math.log(tot)
-                ll = 0.0
-                for e in range(obs_ptr[m], obs_ptr[m + 1]):
-                    ll += obs_w[e] * (cm * Q[obs_s[e], obs_a[e]] - lnorm[obs_s[e]])
-            lw += ll
+            lw += _task_loglik(Q, cont, cm, pi[m], lnorm, m, obs_ptr, obs_s, obs_a, obs_w, c_free)
 
         if not math.isfinite(lw):
             n_bad += 1
@@ -407,8 +452,8 @@ def _lw_block(rng, n, start, eta_alpha, eta_beta, gamma, tk, lu_nnz, obs_ptr, ob
                 top_c[p] = c
                 top_alpha[p] = alpha
                 top_rho[p] = rho
-    return (mx, s1, s2, n_bad, w_rho, w_rho2, w_pi, w_c, w_c2, w_beta, w_alpha, top_lw, top_idx,
-            top_c, top_beta, top_alpha, top_rho)
+    return (mx, s1, s2, n_bad, n_lazy, w_rho, w_rho2, w_pi, w_c, w_c2, w_beta, w_alpha, top_lw,
+            top_idx, top_c, top_beta, top_alpha, top_rho)
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,6 +466,7 @@ class Stats:
 
     n: int
     n_bad: int
+    n_lazy: int
     max_lw: float
     s1: float
     s2: float
@@ -438,12 +484,12 @@ class Stats:
     top_alpha: np.ndarray
     top_rho: np.ndarray
 
-    SCALARS = ("n", "n_bad", "max_lw", "s1", "s2", "w_beta")
+    SCALARS = ("n", "n_bad", "n_lazy", "max_lw", "s1", "s2", "w_beta")
 
     @classmethod
     def empty(cls, M: int, S: int, A: int, top_k: int) -> Stats:
         z = np.zeros
-        return cls(0, 0, -np.inf, 0.0, 0.0, z((M, S, A)), z((M, S, A)), z((M, S, A)), z(M),
+        return cls(0, 0, 0, -np.inf, 0.0, 0.0, z((M, S, A)), z((M, S, A)), z((M, S, A)), z(M),
                    z(M), 0.0, z(S), np.full(top_k, -np.inf), np.full(top_k, -1, np.int64),
                    z((top_k, M)), z(top_k), z((top_k, S)), z((top_k, M, S, A)))
 
@@ -455,7 +501,7 @@ class Stats:
         kw: dict[str, Any] = {}
         for k in cls.__dataclass_fields__:
             v = np.array(state[k])
-            if k in ("n", "n_bad"):
+            if k in ("n", "n_bad", "n_lazy"):
                 kw[k] = int(v)
             elif k in cls.SCALARS:
                 kw[k] = float(v)
@@ -485,7 +531,7 @@ def fold(a: Stats, b: Stats) -> Stats:
         return np.concatenate([x, y])[sel]
 
     return Stats(
-        n=a.n + b.n, n_bad=a.n_bad + b.n_bad, max_lw=m if (a.s1 > 0 or b.s1 > 0) else -np.inf,
+        n=a.n + b.n, n_bad=a.n_bad + b.n_bad, n_lazy=a.n_lazy + b.n_lazy, max_lw=m if (a.s1 > 0 or b.s1 > 0) else -np.inf,
         s1=fa * a.s1 + fb * b.s1, s2=fa * fa * a.s2 + fb * fb * b.s2,
         w_rho=fa * a.w_rho + fb * b.w_rho, w_rho2=fa * a.w_rho2 + fb * b.w_rho2,
         w_pi=fa * a.w_pi + fb * b.w_pi, w_c=fa * a.w_c + fb * b.w_c,
@@ -519,6 +565,8 @@ class Job:
     ost_w: np.ndarray
     proposal: Proposal
     c_free: bool
+    order: np.ndarray  # task evaluation order (prior proposal): most informative first
+    lazy: bool = True  # skip the solves of samples whose weight is already exactly 0
 
     @property
     def n_blocks(self) -> int:
@@ -541,11 +589,12 @@ def run_block(job: Job, b: int) -> Stats:
     out = _lw_block(block_rng(job.seed, b), hi - lo, lo, job.prior.eta_alpha, job.prior.eta_beta,
                     job.prior.gamma, job.tk, job.lu_nnz, job.obs_ptr, job.obs_s, job.obs_a,
                     job.obs_w, job.ost_ptr, job.ost_s, job.ost_w, not p.is_prior, p.mult, p.add,
-                    p.has_rows, p.row_mix, p.c_cond, p.c_mix, p.c_infl, job.c_free, job.top_k)
-    (mx, s1, s2, n_bad, w_rho, w_rho2, w_pi, w_c, w_c2, w_beta, w_alpha, top_lw, top_idx, top_c,
-     top_beta, top_alpha, top_rho) = out
+                    p.has_rows, p.row_mix, p.c_cond, p.c_mix, p.c_infl, job.c_free, job.top_k,
+                    job.order, job.lazy)
+    (mx, s1, s2, n_bad, n_lazy, w_rho, w_rho2, w_pi, w_c, w_c2, w_beta, w_alpha, top_lw, top_idx,
+     top_c, top_beta, top_alpha, top_rho) = out
     sel = _sort_top(top_lw, top_idx, job.top_k)
-    return Stats(n=hi - lo, n_bad=int(n_bad), max_lw=float(mx), s1=float(s1), s2=float(s2),
+    return Stats(n=hi - lo, n_bad=int(n_bad), n_lazy=int(n_lazy), max_lw=float(mx), s1=float(s1), s2=float(s2),
                  w_rho=w_rho, w_rho2=w_rho2, w_pi=w_pi, w_c=w_c, w_c2=w_c2, w_beta=float(w_beta),
                  w_alpha=w_alpha, top_lw=top_lw[sel], top_idx=top_idx[sel], top_c=top_c[sel],
                  top_beta=top_beta[sel], top_alpha=top_alpha[sel], top_rho=top_rho[sel])
@@ -586,6 +635,7 @@ class LWResult:
     block_size: int
     prior: Prior
     n_nonfinite: int
+    n_lazy: int  # samples whose remaining tasks were not solved (weight exactly 0)
     seconds: float
     samples_per_second: float
     resumed_from_block: int
@@ -612,13 +662,15 @@ class LWResult:
             "c_mean": self.c_mean.tolist(),
             "beta_mean": float(self.beta_mean),
             "n_nonfinite": int(self.n_nonfinite),
+            "n_lazy": int(self.n_lazy),
             "resumed_from_block": int(self.resumed_from_block),
             "backend": self.backend,
             "top_log_weights": self.top["log_weight"].tolist(),
             "top_indices": self.top["index"].tolist(),
             "options": {"samples": int(self.samples), "seed": int(self.seed),
                         "proposal": self.proposal["kind"], "divide": bool(self.divide),
-                        "c_free": bool(self.c_free), "block_size": int(self.block_size)},
+                        "c_free": bool(self.c_free), "block_size": int(self.block_size),
+                        "eta_alpha": self.prior.eta_alpha, "eta_beta": self.prior.eta_beta},
             **self.extra,
         }
         if self.warning:
@@ -630,6 +682,7 @@ def _finish(st: Stats, T: SparseT, prior: Prior, c_free: bool) -> dict[str, Any]
     if st.s1 <= 0.0:
         raise RuntimeError("likelihood weighting: no sample has a finite weight")
     s1 = st.s1
+    keep = st.top_idx >= 0  # fewer samples than top_k leave empty slots
     reward_mean = st.w_rho / s1
     c_mean = st.w_c / s1
     Q = q_exact_batch(T, reward_mean, prior.gamma)
@@ -650,8 +703,9 @@ def _finish(st: Stats, T: SparseT, prior: Prior, c_free: bool) -> dict[str, Any]
         "ess": s1 * s1 / st.s2,
         "max_weight": 1.0 / s1,
         "log_evidence": st.max_lw + math.log(s1) - math.log(st.n),
-        "top": {"log_weight": st.top_lw, "index": st.top_idx, "c": st.top_c, "beta": st.top_beta,
-                "alpha": st.top_alpha, "reward": st.top_rho},
+        "top": {"log_weight": st.top_lw[keep], "index": st.top_idx[keep], "c": st.top_c[keep],
+                "beta": st.top_beta[keep], "alpha": st.top_alpha[keep],
+                "reward": st.top_rho[keep]},
     }
 
 
@@ -730,14 +784,18 @@ def _as_sparse_mdp(mdp: MDP | np.ndarray | SparseT) -> tuple[SparseT, float | No
 
 def build_job(N: np.ndarray, n_traj: np.ndarray, T: SparseT, *, samples: int, seed: int,
               proposal: Proposal, divide: bool, prior: Prior, block_size: int, top_k: int,
-              c_free: bool) -> Job:
+              c_free: bool, lazy: bool = True) -> Job:
     """The picklable description of a run (counts already checked)."""
     obs = observations(N, n_traj, divide)
     ost = observed_states(N, n_traj, divide)
+    # the task whose likelihood weight is largest first: it rules out most samples
+    weight = np.array([obs[3][obs[0][m]:obs[0][m + 1]].sum() for m in range(N.shape[0])])
+    order = np.argsort(-weight, kind="stable").astype(np.int64)
     return Job(seed=int(seed), samples=int(samples), block_size=int(block_size),
                top_k=int(top_k), prior=prior, tk=T.kernel_args(), lu_nnz=T.lu_nnz,
                obs_ptr=obs[0], obs_s=obs[1], obs_a=obs[2], obs_w=obs[3], ost_ptr=ost[0],
-               ost_s=ost[1], ost_w=ost[2], proposal=proposal, c_free=bool(c_free))
+               ost_s=ost[1], ost_w=ost[2], proposal=proposal, c_free=bool(c_free), order=order,
+               lazy=bool(lazy))
 
 
 def run_job(job: Job, *, start_block: int = 0, state: Stats | None = None,
@@ -783,12 +841,13 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, s
         checkpoint: Path | str | None = None, checkpoint_every: float = CHECKPOINT_EVERY,
         restart: bool = False, progress: bool | str = True, c_free: bool = False,
         top_k: int = DEFAULT_TOP, proposal_options: dict[str, Any] | None = None,
+        eta_alpha: float | None = None, eta_beta: float | None = None, lazy: bool = True,
         callback: Callable[[int, int], None] | None = None) -> LWResult:
     """Likelihood weighting over ``samples`` draws (Figs 4.4-4.6), streamed (module doc).
 
     ``N`` (M, S, A) per-task state-action counts, ``n_traj`` (M,) trajectories per task;
     ``mdp`` an :class:`MDP` (or T itself, dense or :class:`SparseT`).  ``prior`` defaults to
-    ``Prior(gamma=mdp.gamma)``.  ``proposal``: ``"prior"`` (the thesis) or ``"data"``
+    ``Prior(gamma=mdp.gamma)``; ``eta_alpha``/``eta_beta`` override its rates.  ``proposal``: ``"prior"`` (the thesis) or ``"data"``
     (:mod:`.proposals`, options in ``proposal_options``).  ``divide``: divide each task's
     log-likelihood by n_traj (Fig 4.5).  ``c_free``: the policy of Eq 5.2 (c is still drawn
     and reported but does not enter the likelihood).
@@ -799,11 +858,19 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, s
     folded state is saved every ``checkpoint_every`` seconds and on interruption; a later
     call with the same configuration resumes from it (``restart`` discards it), and it is
     removed when the run completes.  ``callback(blocks_done, n_blocks)`` is called after each
-    folded block.
+    folded block.  ``lazy`` (prior proposal): do not solve the remaining tasks of a sample
+    whose weight is already exactly 0.0 (see the kernel); the numbers are the same.
     """
     t0 = time.perf_counter()
     T, gamma = _as_sparse_mdp(mdp)
     prior = prior if prior is not None else Prior(gamma=gamma if gamma is not None else 0.99)
+    if eta_alpha is not None or eta_beta is not None:
+        try:
+            prior = Prior(eta_alpha=prior.eta_alpha if eta_alpha is None else eta_alpha,
+                          eta_beta=prior.eta_beta if eta_beta is None else eta_beta,
+                          gamma=prior.gamma)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
     N, n_traj = _check_inputs(N, n_traj, T.n_states, T.n_actions)
     if int(samples) < 1:
         raise InputError(f"--samples must be at least 1, got {samples}")
@@ -818,7 +885,8 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, s
     prop = make_proposal(proposal, N, n_traj, divide=divide, c_free=bool(c_free),
                          **(proposal_options or {}))
     job = build_job(N, n_traj, T, samples=samples, seed=seed, proposal=prop, divide=divide,
-                    prior=prior, block_size=block_size, top_k=top_k, c_free=c_free)
+                    prior=prior, block_size=block_size, top_k=top_k, c_free=c_free,
+                    lazy=lazy)
     config = {"kernel": KERNEL_VERSION, "samples": job.samples, "seed": job.seed,
               "block_size": job.block_size, "top_k": job.top_k, "prior": prior.to_dict(),
               "divide": bool(divide), "c_free": bool(c_free), "proposal": prop.kind,
@@ -865,7 +933,7 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP | np.ndarray | SparseT, *, s
         warnings.warn(warning, LowESSWarning, stacklevel=2)
     return LWResult(**out, samples=job.samples, seed=job.seed, proposal=prop.to_dict(),
                     divide=bool(divide), c_free=bool(c_free), block_size=job.block_size,
-                    prior=prior, n_nonfinite=final.n_bad, seconds=seconds,
+                    prior=prior, n_nonfinite=final.n_bad, n_lazy=final.n_lazy, seconds=seconds,
                     samples_per_second=n_new / max(seconds, 1e-9),
                     resumed_from_block=start_block,
                     backend=backend_name(workers, scheduler, n_threads), warning=warning)

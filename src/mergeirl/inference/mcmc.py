@@ -37,6 +37,15 @@ each task's log-likelihood by its number of trajectories, as the thesis does.
 Chains run independently (one task each) through :mod:`mergeirl.inference.backends`, so
 the same seed gives the same draws in-process, on a local Dask cluster or on a remote one.
 
+What mixes and what does not (measured; see ``benchmarks/bench_mcmc.py`` and the README).
+The posterior mean policy is close to the truth at visited states and two seeds agree,
+but the chains do not converge by split R-hat: with the prior's small Dirichlet
+concentrations (alpha ~ 0.1) every reward row has integrable spikes at the faces
+``rho[s, a] = 0``, and in these coordinates the entries near the face lie in exponentially
+thin shells next to the smallest-reward entry (a funnel whose neck is ``u``).  NUTS's step
+size collapses to ~1e-3 and every trajectory hits the maximum tree depth.  Treat the
+R-hat/ESS in ``summary.json`` as the honest verdict on a run.
+
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
 ``diagnostics`` (split R-hat, effective sample size; Gelman et al., *BDA3*, 11.4-11.5).
 """
@@ -64,14 +73,18 @@ class MCMCConfig:
     """Sampler settings; the defaults are what the benchmark and the demo use."""
 
     chains: int = 2
-    warmup: int = 200
-    draws: int = 150
-    max_tree_depth: int = 6
+    warmup: int = 150
+    draws: int = 100
+    max_tree_depth: int = 5
     target_accept: float = 0.8
     divide: bool = False
     eta_alpha: float = 10.0
     eta_beta: float = 5.0
-    exact_jacobian: bool = True
+    # log|det(I - gamma P_greedy)| is piecewise constant: it jumps whenever a state's greedy
+    # action changes, which breaks the leapfrog integrator (step sizes collapse to ~1e-100
+    # on the demo data).  Off by default; the target then omits that factor (see README).
+    exact_jacobian: bool = False
+    init_jitter: float = 0.1
     fisher_pseudo: float = 1.0
     fisher_ridge: float = 0.1
 
@@ -171,7 +184,7 @@ def _prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, cfg: MCMCConfig) -> di
     else:
         weight = np.ones(N.shape[0])
     T = np.asarray(mdp.T, dtype=np.float64)
-    S, A = mdp.n_states, mdp.n_actions
+    S = mdp.n_states
     g = float(mdp.gamma)
     Pbar = T.mean(axis=1)
     K0 = g * np.linalg.solve(np.eye(S) - g * Pbar, Pbar)
@@ -272,6 +285,10 @@ def run_chain(chain: int, *, data: dict[str, np.ndarray], cfg: MCMCConfig, seed:
     mc = MCMC(kernel, num_warmup=cfg.warmup, num_samples=cfg.draws, num_chains=1,
               progress_bar=progress, chain_method="sequential")
     init = {k: jnp.asarray(v) for k, v in _init_params(M, S, A).items()}
+    # Seeded, chain-specific start around the empirical policy: breaks exact ties of the
+    # greedy action at unvisited states and gives R-hat over-dispersed starts.
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(chain, 1)))
+    init["z"] = init["z"] + cfg.init_jitter * jnp.asarray(rng.normal(size=init["z"].shape))
     mc.run(jax.random.PRNGKey(chain_seed(seed, chain)), init_params=init,
            extra_fields=("accept_prob", "diverging", "num_steps", "adapt_state.step_size"))
     samples = mc.get_samples()
@@ -308,8 +325,15 @@ def monitored_entries(N: np.ndarray, min_visits: int = MONITOR_MIN_VISITS) -> np
     return np.stack([np.repeat(m, A), np.repeat(s, A), np.tile(np.arange(A), m.size)], axis=1)
 
 
-def convergence(policy_trace: np.ndarray, c_trace: np.ndarray) -> dict[str, Any]:
-    """Split R-hat and effective sample size (numpyro's definitions) of policy entries and c."""
+def convergence(policy_trace: np.ndarray, c_trace: np.ndarray,
+                entry_counts: np.ndarray | None = None) -> dict[str, Any]:
+    """Split R-hat and effective sample size (numpyro's definitions) of policy entries and c.
+
+    ``policy_trace`` is (chains, draws, K) over the monitored entries, ``c_trace`` (chains,
+    draws, M).  With ``entry_counts`` (K,), the same figures are also given for the entries
+    whose action was observed at least 5 times (``*_observed``), which separates the
+    data-pinned entries from those the prior alone places.
+    """
     from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
 
     out: dict[str, Any] = {"monitor_min_visits": MONITOR_MIN_VISITS,
@@ -326,6 +350,14 @@ def convergence(policy_trace: np.ndarray, c_trace: np.ndarray) -> dict[str, Any]
     else:
         out["policy_rhat_max"] = float("nan")
         out["policy_ess_min"] = float(pt.shape[0] * pt.shape[1]) if pt.shape[2] else float("nan")
+    if entry_counts is not None and pt.shape[0] >= 2 and pt.shape[2]:
+        obs = np.asarray(entry_counts) >= 5
+        if obs.any():
+            r = np.asarray(split_gelman_rubin(pt[:, :, obs]))
+            e = np.asarray(effective_sample_size(pt[:, :, obs]))
+            out["policy_rhat_max_observed"] = float(np.nanmax(r))
+            out["policy_ess_min_observed"] = float(np.nanmin(e))
+            out["observed_entries"] = int(obs.sum())
     ct = np.asarray(c_trace, dtype=np.float64)
     if ct.shape[0] >= 2:
         out["c_rhat"] = np.asarray(split_gelman_rubin(ct)).tolist()
@@ -336,7 +368,7 @@ def convergence(policy_trace: np.ndarray, c_trace: np.ndarray) -> dict[str, Any]
 
 
 def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 2,
-        warmup: int = 200, draws: int = 150, divide: bool = False, workers: int | None = None,
+        warmup: int = 150, draws: int = 100, divide: bool = False, workers: int | None = None,
         scheduler: str | None = None, progress: bool = True, **options: Any) -> MCMCResult:
     """Sample the thesis's posterior with NUTS in policy-logit coordinates (see module doc).
 
@@ -359,7 +391,7 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
     policy_mean = pol_chains.mean(axis=0)
     c_trace = np.stack([r["c"] for r in results])
     ptrace = np.stack([r["policy_trace"] for r in results])
-    diag = convergence(ptrace, c_trace)
+    diag = convergence(ptrace, c_trace, data["N"][mon[:, 0], mon[:, 1], mon[:, 2]])
     return MCMCResult(
         policy=policy_mean,
         policy_mean=policy_mean,
@@ -425,7 +457,7 @@ def heldout_loglik(policy: np.ndarray, test: Any, bounds: np.ndarray) -> tuple[f
 
 def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
                      extra: dict[int, np.ndarray] | None = None, fraction: float = 0.2,
-                     seed: int = 0, chains: int = 1, warmup: int = 100, draws: int = 50,
+                     seed: int = 0, chains: int = 1, warmup: int = 60, draws: int = 30,
                      divide: bool = False, progress: bool = True,
                      **options: Any) -> dict[str, Any]:
     """Held-out log-likelihood per step of the model with K sections, for each K in ``ks``.
@@ -443,7 +475,8 @@ def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
     ss = mdp.statespace
     counts = sec.atom_counts(train["y"].to_numpy(), train["state"].to_numpy(),
                              train["action"].to_numpy(), ss.n_states, ss.n_actions)
-    seg = sec.segment(counts, max_sections=max(ks), seed=seed)
+    # sections of at least 50 ft (20 atoms): no slivers at the sparse ends of the road
+    seg = sec.segment(counts, max_sections=max(ks), seed=seed, min_atoms=20)
     candidates = {k: np.asarray(seg.bounds_by_k[k]) for k in ks if k in seg.bounds_by_k}
     for k, b in (extra or {}).items():
         candidates.setdefault(int(k), np.asarray(b))
@@ -468,11 +501,11 @@ def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
 # Run folder
 
 
-def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, warmup: int = 200,
-             draws: int = 150, divide: bool = False, workers: int | None = None,
+def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, warmup: int = 150,
+             draws: int = 100, divide: bool = False, workers: int | None = None,
              scheduler: str | None = None, progress: bool = True, compare: bool = True,
-             compare_ks: tuple[int, ...] = (1, 2, 3, 4), compare_warmup: int = 100,
-             compare_draws: int = 50, **options: Any) -> dict[str, Any]:
+             compare_ks: tuple[int, ...] = (1, 2, 3, 4), compare_warmup: int = 60,
+             compare_draws: int = 30, **options: Any) -> dict[str, Any]:
     """``mergeirl infer RUN --method mcmc``: fit, compare numbers of sections, write files.
 
     Writes ``posterior.npz`` (``reward_mean``, ``policy`` = ``policy_mean`` (E[pi]),

@@ -105,6 +105,18 @@ def merge_section_of(bounds: np.ndarray, y: float = MERGE_Y) -> int:
     return m if m >= 0 else len(bounds) // 2
 
 
+def _counts(post: dict[str, np.ndarray] | None, traj: Any, bounds: np.ndarray,
+            ss: StateSpace) -> np.ndarray | None:
+    """Per-section counts N[m, s, a]: the posterior's own (what it was fitted to), else the
+    trajectories' under ``bounds``, else None."""
+    shape = (len(bounds), ss.n_states, ss.n_actions)
+    if post is not None and "counts" in post and post["counts"].shape == shape:
+        return post["counts"]
+    if traj is not None:
+        return task_counts(traj, bounds, ss.n_states, ss.n_actions)[0]
+    return None
+
+
 def _say(progress: bool, msg: str) -> None:
     if progress:
         sys.stderr.write(msg + "\n")
@@ -128,6 +140,9 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
     traj = load_trajectories(run) if (run / TRAJECTORIES).exists() else None
     bounds = check_bounds(post["bounds"]) if post is not None and "bounds" in post else load_bounds(run)
     names = F.section_names(bounds)
+    counts = _counts(post, traj, bounds, ss)
+    seen = counts.sum(axis=2) > 0 if counts is not None else None
+    grey = " Grey rows: states never visited in that section." if seen is not None else ""
     pngs: list[str] = []
 
     def fig(fig_obj: Any, name: str, title: str, caption: str) -> str:
@@ -177,33 +192,35 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
         method = (summary or {}).get("method", "?")
         if "reward_mean" in post:
             body += fig(F.matrices(post["reward_mean"], names, ss,
-                                   f"Fig 4.8: expected rewards per section ({method})"),
+                                   f"Fig 4.8: expected rewards per section ({method})", seen),
                         "fig4_8_rewards", "Fig 4.8",
                         "Posterior mean reward rho_m(s, a); rows are states, columns actions; "
-                        "each row coloured by its own min..max (Fig 4.7).")
+                        "each row coloured by its own min..max (Fig 4.7)." + grey)
         if "policy" in post:
             body += fig(F.matrices(post["policy"], names, ss,
-                                   f"Fig 4.10: policies per section ({method})"),
+                                   f"Fig 4.10: policies per section ({method})", seen),
                         "fig4_10_policies", "Fig 4.10",
                         "The policy pi_m(a|s) used by predict and evaluate; each row coloured by "
-                        "its own min..max (Fig 4.9).")
+                        "its own min..max (Fig 4.9)." + grey)
             m = merge_section_of(bounds) if merge_section is None else int(merge_section)
             if not 0 <= m < len(bounds):
                 raise InputError(f"merge_section: {m} is not a section (0..{len(bounds) - 1})")
             label = names[m].replace("\n", " ")
-            body += fig(F.gap_blocks(post["policy"][m], ss, f"Fig 4.11: section {label}, policy by gap block"),
+            seen_m = None if seen is None else seen[m]
+            body += fig(F.gap_blocks(post["policy"][m], ss,
+                                     f"Fig 4.11: section {label}, policy by gap block", seen_m),
                         "fig4_11_merge_policy", "Fig 4.11",
                         "One panel per gap bin; within a panel relative velocity falls from >45 "
-                        "to <-45 ft/s top to bottom; columns are actions.")
+                        "to <-45 ft/s top to bottom; columns are actions." + grey)
             if "reward_mean" in post:
                 body += fig(F.gap_blocks(post["reward_mean"][m], ss,
-                                         f"Fig 4.11: section {label}, reward by gap block"),
+                                         f"Fig 4.11: section {label}, reward by gap block", seen_m),
                             "fig4_11_merge_reward", "Fig 4.11 (reward)",
                             "The same layout for the posterior mean reward.")
         runs = _runs(run, post)
         if runs:
             body += fig(F.runs_side_by_side(runs, bounds, ss,
-                                            "Fig 4.12: policies from independent runs / chains"),
+                                            "Fig 4.12: policies from independent runs / chains", seen),
                         "fig4_12_runs", "Fig 4.12",
                         "Each section's policy from every independent run (or MCMC chain), side "
                         "by side: their differences are the run-to-run spread.")

@@ -17,6 +17,7 @@ from matplotlib.figure import Figure
 from mergeirl.statespace import StateSpace
 
 CMAP = "viridis"
+UNSEEN_GREY = "0.82"  # rows of states with no visit in that section
 
 
 def row_scaled(matrix: np.ndarray) -> np.ndarray:
@@ -25,6 +26,21 @@ def row_scaled(matrix: np.ndarray) -> np.ndarray:
     lo = x.min(axis=-1, keepdims=True)
     span = x.max(axis=-1, keepdims=True) - lo
     return np.where(span > 0, (x - lo) / np.where(span > 0, span, 1.0), 0.5)
+
+
+def _shown(matrix: np.ndarray, seen: np.ndarray | None) -> np.ma.MaskedArray:
+    """Row-scaled matrix with the rows of unvisited states masked (drawn grey)."""
+    scaled = row_scaled(matrix)
+    mask = np.zeros(scaled.shape, dtype=bool)
+    if seen is not None:
+        mask[~np.asarray(seen, dtype=bool)] = True
+    return np.ma.masked_array(scaled, mask)
+
+
+def _cmap():  # type: ignore[no-untyped-def]
+    from matplotlib import colormaps
+
+    return colormaps[CMAP].with_extremes(bad=UNSEEN_GREY)
 
 
 def section_names(bounds: np.ndarray) -> list[str]:
@@ -81,9 +97,11 @@ def _gap_ticks(ax, ss: StateSpace, labels: bool) -> None:  # type: ignore[no-unt
         ax.axhline(k * R - 0.5, color="white", lw=0.4)
 
 
-def matrices(arrays: np.ndarray, names: Sequence[str], ss: StateSpace, title: str) -> Figure:
+def matrices(arrays: np.ndarray, names: Sequence[str], ss: StateSpace, title: str,
+             seen: np.ndarray | None = None) -> Figure:
     """Figs 4.8/4.10: one states x actions panel per matrix (e.g. per section), rows scaled
-    per state.  Rows are grouped in gap blocks of ``n_relvel`` relative-velocity rows."""
+    per state.  Rows are grouped in gap blocks of ``n_relvel`` relative-velocity rows;
+    ``seen`` (panels x states, bool) greys out the states never visited."""
     arrays = np.asarray(arrays)
     n = arrays.shape[0]
     width = 1.8 + 1.5 * n
@@ -92,7 +110,8 @@ def matrices(arrays: np.ndarray, names: Sequence[str], ss: StateSpace, title: st
     fig.subplots_adjust(left=1.2 / width, right=1 - 0.7 / width, top=0.93, bottom=0.1, wspace=0.12)
     im = None
     for k, ax in enumerate(axes):
-        im = ax.imshow(row_scaled(arrays[k]), aspect="auto", cmap=CMAP, vmin=0, vmax=1,
+        im = ax.imshow(_shown(arrays[k], None if seen is None else seen[k]), aspect="auto",
+                       cmap=_cmap(), vmin=0, vmax=1,
                        interpolation="nearest")
         ax.set_title(names[k], fontsize=8)
         ax.set_xticks(np.arange(ss.n_actions))
@@ -108,21 +127,24 @@ def matrices(arrays: np.ndarray, names: Sequence[str], ss: StateSpace, title: st
     return fig
 
 
-def gap_blocks(matrix: np.ndarray, ss: StateSpace, title: str) -> Figure:
+def gap_blocks(matrix: np.ndarray, ss: StateSpace, title: str,
+               seen: np.ndarray | None = None) -> Figure:
     """Fig 4.11: one section's matrix laid out by gap block: one small panel per gap bin,
-    each ``n_relvel`` relative-velocity rows (from >45 down to <-45 ft/s) x actions."""
+    each ``n_relvel`` relative-velocity rows (from >45 down to <-45 ft/s) x actions;
+    ``seen`` (states, bool) greys out the states never visited."""
     matrix = np.asarray(matrix)
     G, R = ss.n_gap, ss.n_relvel
     cols = int(np.ceil(G / 2))
     fig = Figure(figsize=(1.35 * cols + 1, 5.8))
     axes = np.atleast_2d(fig.subplots(2, cols)).ravel()
-    scaled = row_scaled(matrix)
+    scaled = _shown(matrix, seen)
+    cmap = _cmap()
     rl = ss.relvel_labels()
     for g, ax in enumerate(axes):
         if g >= G:
             ax.axis("off")
             continue
-        ax.imshow(scaled[g * R:(g + 1) * R], aspect="auto", cmap=CMAP, vmin=0, vmax=1,
+        ax.imshow(scaled[g * R:(g + 1) * R], aspect="auto", cmap=cmap, vmin=0, vmax=1,
                   interpolation="nearest")
         ax.set_title(f"gap {ss.gap_labels()[g]}", fontsize=7)
         ax.set_xticks(np.arange(ss.n_actions))
@@ -137,9 +159,10 @@ def gap_blocks(matrix: np.ndarray, ss: StateSpace, title: str) -> Figure:
 
 
 def runs_side_by_side(runs: Sequence[tuple[str, np.ndarray]], bounds: np.ndarray, ss: StateSpace,
-                      title: str) -> Figure:
+                      title: str, seen: np.ndarray | None = None) -> Figure:
     """Fig 4.12: the same section's policy from independent runs (or chains) side by side,
-    grouped by section, so that the run-to-run spread is visible."""
+    grouped by section, so that the run-to-run spread is visible; ``seen`` (sections x
+    states, bool) greys out the states never visited."""
     M, R = len(bounds), len(runs)
     group = 0.75 * R + 0.4  # inches per section
     label = 0.9  # inches for the gap labels left of the first group
@@ -156,7 +179,8 @@ def runs_side_by_side(runs: Sequence[tuple[str, np.ndarray]], bounds: np.ndarray
         sub.suptitle(names[m].replace("\n", " "), fontsize=8, y=0.96)
         for r, (label, pol) in enumerate(runs):
             ax = axes[r]
-            ax.imshow(row_scaled(np.asarray(pol)[m]), aspect="auto", cmap=CMAP, vmin=0, vmax=1,
+            ax.imshow(_shown(np.asarray(pol)[m], None if seen is None else seen[m]),
+                      aspect="auto", cmap=_cmap(), vmin=0, vmax=1,
                       interpolation="nearest")
             ax.set_title(label, fontsize=6)
             ax.set_xticks([])
