@@ -16,9 +16,6 @@ from mergeirl.io import write_json
 from mergeirl.tasks import task_counts
 from test_report import synthetic_run
 
-# Simulated lane-6 vehicles of the slow end-to-end check (a fifth of them held out).
-SLOW_VEHICLES = 400
-
 
 def _df(y, s, a, vehicle=None):
     n = len(y)
@@ -174,25 +171,4 @@ def test_evaluate_command_bad_arguments(tmp_path, capsys, argv):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "error" in err
-
-
-@pytest.mark.slow
-def test_fitted_model_is_close_to_the_truth_on_simulated_three_section_data(tmp_path):
-    """The issue's must-show: on simulated 3-section data the model fitted (with the default
-    sampler) on the training vehicles beats uniform and pooled on held-out vehicles, and its
-    log-likelihood per step is within 2% of the true policies' on the same vehicles."""
-    from mergeirl.extract import extract_run
-    from mergeirl.sections import sections_run
-    from mergeirl.simulate import simulate_to_dir
-
-    paths = simulate_to_dir(tmp_path / "data", seed=0, n_vehicles=SLOW_VEHICLES)
-    run = tmp_path / "run"
-    extract_run([paths["trajectories"]], run, progress=False)
-    sections_run(run)
-    out = ev.evaluate_run(run, truth=paths["truth"], progress=False)
-    h = out["heldout"]
-    assert out["method"] == "mcmc"
-    assert h["model"] > h["uniform"] and h["model"] > h["pooled"]
-    assert (h["truth"] - h["model"]) / abs(h["truth"]) < 0.02
-    assert out["truth"]["policy_error"]["model"] < out["truth"]["policy_error"]["pooled"]
 

@@ -177,3 +177,27 @@ def test_demo_then_run_from_files_to_findings(tmp_path, capsys):
     assert json.loads((again / "summary.json").read_text())["samples"] == 300
     assert tomllib.loads((again / "config.toml").read_text())["report"]["dpi"] == 40
     assert json.loads((again / "evaluation.json").read_text())["truth"] is None  # none given
+
+
+@pytest.mark.slow
+def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_path, capsys):
+    """The README's demo (`mergeirl demo`, default data and sampler) ends with the report's
+    path; on its simulated 3-section data the model fitted on the training vehicles beats
+    uniform and pooled on the held-out vehicles and is within 2% of the true policies'
+    log-likelihood per step on the same vehicles."""
+    import json
+
+    run = tmp_path / "demo"
+    assert cli_main(["demo", "--run", str(run)]) == 0
+    captured = capsys.readouterr()
+    assert captured.out.strip().splitlines()[-1] == str(run / "report.html")
+    assert "[5/5] report done" in captured.err  # progress, one line per stage
+    assert (run / "report.html").stat().st_size > 100_000
+
+    ev = json.loads((run / "evaluation.json").read_text())
+    h = ev["heldout"]
+    assert ev["method"] == "mcmc"
+    assert h["model"] > h["uniform"] and h["model"] > h["pooled"]
+    assert (h["truth"] - h["model"]) / abs(h["truth"]) < 0.02
+    assert ev["truth"]["policy_error"]["model"] < ev["truth"]["policy_error"]["pooled"]
+    assert ev["split"]["test_vehicles"] >= 100

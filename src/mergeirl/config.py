@@ -75,8 +75,8 @@ DEFAULTS: dict[str, Any] = {
         },
         "mcmc": {
             "chains": 2,
-            "warmup": 200,
-            "draws": 150,
+            "warmup": 150,
+            "draws": 100,
             "divide": False,
             "workers": "auto",
             "scheduler": "",

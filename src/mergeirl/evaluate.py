@@ -41,6 +41,7 @@ from mergeirl.runfolder import (
     load_trajectories,
     require_run,
 )
+from mergeirl.sections import hellinger  # Eq 3.1, the one definition
 from mergeirl.tasks import check_bounds, section_of, task_counts, whole_road
 
 # Probabilities are floored here before the log so that a policy that gives an observed
@@ -104,12 +105,6 @@ def score_policy(policy: np.ndarray, test: pd.DataFrame, bounds: Any) -> dict[st
         "accuracy": float(np.mean(rows.argmax(axis=1) == a)),
         "steps": steps,
     }
-
-
-def hellinger(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hellinger distance (Eq 3.1) between distributions along the last axis, in [0, 1]."""
-    bc = np.sum(np.sqrt(np.asarray(p) * np.asarray(q)), axis=-1)
-    return np.sqrt(np.clip(1.0 - bc, 0.0, 1.0))
 
 
 def policy_error(policy: np.ndarray, bounds: Any, true_policy: np.ndarray, true_bounds: Any,
@@ -251,8 +246,8 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
         "smoothing": smoothing,
         "bounds": b.tolist(),
         "fits": {
-            "model": {"seconds": t_model, **_summary_of(model)},
-            "pooled": {"seconds": t_pooled, **_summary_of(pooled)},
+            "model": {**_summary_of(model), "wall_seconds": t_model},
+            "pooled": {**_summary_of(pooled), "wall_seconds": t_pooled},
         },
     }
     if truth is not None:

@@ -26,6 +26,10 @@ def _atomic(path: Path, write: Callable[[Path], None], suffix: str = "") -> Path
     tmp_path = Path(tmp)
     try:
         write(tmp_path)
+        # mkstemp makes the file 0600; a run folder's files should be as readable as any other
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)

@@ -69,19 +69,6 @@ def _statespace(run: Path) -> StateSpace:
     return StateSpace.from_dict(meta["statespace"]) if meta and "statespace" in meta else thesis()
 
 
-def _profile_from_trajectories(traj: Any, atom: float = 2.5) -> dict[str, np.ndarray]:
-    """Fig 3.4's data when sections.json has none: mean vel/accel per ``atom`` ft of road."""
-    y = traj["y"].to_numpy()
-    keep = (y >= 0) & (y < 1200)
-    k = (y[keep] // atom).astype(np.int64)
-    n = int(np.ceil(1200 / atom))
-    frames = np.bincount(k, minlength=n)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vel = np.bincount(k, traj["vel"].to_numpy()[keep], minlength=n) / frames
-        acc = np.bincount(k, traj["accel"].to_numpy()[keep], minlength=n) / frames
-    return {"y": (np.arange(n) + 0.5) * atom, "vel": vel, "accel": acc, "frames": frames}
-
-
 def _runs(run: Path, post: dict[str, np.ndarray] | None) -> list[tuple[str, np.ndarray]]:
     """Policies of independent runs: extra posterior_seed*.npz files (with the main one), else
     the per-chain means ``policy_chains`` of an MCMC posterior."""
@@ -172,7 +159,10 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
     if sections and sections.get("road_profile"):
         profile = {k: np.asarray(v, dtype=float) for k, v in sections["road_profile"].items()}
     elif traj is not None:
-        profile = _profile_from_trajectories(traj)
+        from mergeirl.sections import road_profile
+
+        prof = road_profile(traj["y"].to_numpy(), traj["vel"].to_numpy(), traj["accel"].to_numpy())
+        profile = {c: prof[c].to_numpy(dtype=float) for c in prof.columns}
     if profile is not None:
         raw = sections.get("raw_bounds") if sections else None
         body += fig(F.road_profile(profile["y"], profile["vel"], profile["accel"], bounds,
