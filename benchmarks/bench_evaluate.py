@@ -66,7 +66,7 @@ def main() -> None:
         res = ev.evaluate_run(a.run, truth=a.truth, method=a.method, progress=False)
         out["run"] = {"seconds": time.perf_counter() - t0, "heldout": res["heldout"],
                       "accuracy": res["accuracy"], "truth": res["truth"],
-                      "fit_seconds": {k: v.get("seconds") for k, v in res["fits"].items()}}
+                      "fit_seconds": {k: v.get("wall_seconds") for k, v in res["fits"].items()}}
     print(json.dumps(out, indent=2, default=str))
 
 

@@ -61,7 +61,7 @@ def test_file_and_overrides(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text('[extract]\nlane = 5\n[infer]\nmethod = "lw"\n[infer.lw]\nsamples = 2000\n'
                  "[sections]\nepsilon = 1\n")
-    cfg = load_config(p, {"infer.lw.samples": 300, "evaluate.seed": None})
+    cfg = load_config(p, {"infer.lw.samples": 300, "evaluate.seed": None, "sections.min_support": 5})
     assert cfg["extract"]["lane"] == 5 and cfg["infer"]["lw"]["samples"] == 300
     assert cfg["sections"]["epsilon"] == 1.0 and isinstance(cfg["sections"]["epsilon"], float)
     assert cfg["evaluate"]["seed"] == 0  # None = not given
@@ -69,6 +69,10 @@ def test_file_and_overrides(tmp_path):
     assert method == "lw" and opts["samples"] == 300 and opts["seed"] == 0
     assert opts["workers"] is None and opts["scheduler"] is None  # unset -> automatic
     assert stage_options(cfg, "evaluate")["truth"] is None
+    assert stage_options(cfg, "sections")["min_support"] == 5
+    assert stage_options(load_config(), "sections")["min_support"] is None  # "auto"
+    again = load_config(None, {"infer.lw.workers": 2})
+    assert infer_options(again, "lw")[1]["workers"] == 2
     set_seed(cfg, 7)
     assert {cfg[t]["seed"] for t in ("extract", "sections", "infer", "evaluate")} == {7}
 
@@ -86,6 +90,9 @@ def test_file_and_overrides(tmp_path):
     ("[extract]\nlane = [6]\n", "extract.lane"),
     ("lane = 6\n", "lane"),
     ("[extract\n", "not valid TOML"),
+    ('[sections]\nmethod = "kmeans"\n', "sections.method"),
+    ('[infer.lw]\nproposal = "magic"\n', "infer.lw.proposal"),
+    ('[infer.mcmc]\nworkers = "many"\n', "infer.mcmc.workers"),
 ])
 def test_bad_config_names_the_key(tmp_path, text, key):
     p = tmp_path / "bad.toml"

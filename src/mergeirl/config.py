@@ -121,7 +121,7 @@ def _typename(value: Any) -> str:
 def _check_value(where: str, default: Any, value: Any) -> Any:
     """``value`` if it has the type of ``default`` (ints widen to floats), else InputError."""
     key = where.rsplit(".", 1)[-1]
-    if key in AUTO_OR and default == AUTO:
+    if key in AUTO_OR:
         if value == AUTO or (isinstance(value, AUTO_OR[key]) and not isinstance(value, bool)):
             return value
         raise InputError(f"{where}: must be \"auto\" or {_typename(AUTO_OR[key]())}, got {value!r}")
@@ -180,6 +180,22 @@ def _validate(cfg: dict[str, Any]) -> None:
                       ("sections.delta", sec["delta"])):
         if val <= 0:
             raise InputError(f"{name}: must be positive, got {val}")
+    for name, val, choices in _choices(cfg):
+        if val not in choices:
+            raise InputError(f"{name}: must be one of {', '.join(choices)}, got {val!r}")
+
+
+def _choices(cfg: dict[str, Any]) -> list[tuple[str, Any, tuple[str, ...]]]:
+    """(key, value, allowed values) of the keys that name a choice, from the stages' own lists."""
+    from mergeirl import sections
+    from mergeirl.inference.proposals import PROPOSALS
+
+    sec = cfg["sections"]
+    return [("sections.method", sec["method"], tuple(sections.METHODS)),
+            ("sections.criterion", sec["criterion"], tuple(sections.CRITERIA)),
+            ("sections.unseen", sec["unseen"], tuple(sections.UNSEEN_RULES)),
+            ("sections.into", sec["into"], ("closest", "previous")),
+            ("infer.lw.proposal", cfg["infer"]["lw"]["proposal"], tuple(PROPOSALS))]
 
 
 def _dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:

@@ -92,18 +92,6 @@ def merge_section_of(bounds: np.ndarray, y: float = MERGE_Y) -> int:
     return m if m >= 0 else len(bounds) // 2
 
 
-def _counts(post: dict[str, np.ndarray] | None, traj: Any, bounds: np.ndarray,
-            ss: StateSpace) -> np.ndarray | None:
-    """Per-section counts N[m, s, a]: the posterior's own (what it was fitted to), else the
-    trajectories' under ``bounds``, else None."""
-    shape = (len(bounds), ss.n_states, ss.n_actions)
-    if post is not None and "counts" in post and post["counts"].shape == shape:
-        return post["counts"]
-    if traj is not None:
-        return task_counts(traj, bounds, ss.n_states, ss.n_actions)[0]
-    return None
-
-
 def _say(progress: bool, msg: str) -> None:
     if progress:
         sys.stderr.write(msg + "\n")
@@ -127,7 +115,11 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
     traj = load_trajectories(run) if (run / TRAJECTORIES).exists() else None
     bounds = check_bounds(post["bounds"]) if post is not None and "bounds" in post else load_bounds(run)
     names = F.section_names(bounds)
-    counts = _counts(post, traj, bounds, ss)
+    traj_counts = task_counts(traj, bounds, ss.n_states, ss.n_actions) if traj is not None else None
+    # States seen: in the counts the posterior was fitted to, else in the trajectories.
+    counts = post.get("counts") if post is not None else None
+    if counts is None or counts.shape != (len(bounds), ss.n_states, ss.n_actions):
+        counts = traj_counts[0] if traj_counts is not None else None
     seen = counts.sum(axis=2) > 0 if counts is not None else None
     grey = " Grey rows: states never visited in that section." if seen is not None else ""
     pngs: list[str] = []
@@ -220,8 +212,8 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
     blocks.append(("posterior", "Rewards and policies (Ch. 4)", body))
 
     # -- data support (Fig 5.1) -------------------------------------------------------------------
-    if traj is not None:
-        N, n_traj = task_counts(traj, bounds, ss.n_states, ss.n_actions)
+    if traj_counts is not None:
+        N, n_traj = traj_counts
         body = fig(F.counts_log(N, names, ss), "fig5_1_counts", "Fig 5.1",
                    "How often each state-action pair is seen per section; gaps are zero counts.")
         body += H.table(["section", "frames", "trajectory pieces", "states seen"],
