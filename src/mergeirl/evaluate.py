@@ -42,27 +42,17 @@ from mergeirl.runfolder import (
     require_run,
 )
 from mergeirl.sections import hellinger  # Eq 3.1, the one definition
-from mergeirl.tasks import check_bounds, section_of, task_counts, whole_road
 
-# Probabilities are floored here before the log so that a policy that gives an observed
-# action probability 0 scores a large finite penalty instead of -inf (JSON has no -inf).
-PROB_FLOOR = 1e-300
-
-
-def heldout_split(traj: pd.DataFrame, fraction: float = 0.2, seed: int = 0
-                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(train, test) frames, split by vehicle: ``fraction`` of the vehicles (at least one,
-    at most all but one) drawn without replacement with ``numpy.random.default_rng(seed)``."""
-    if not 0.0 < fraction < 1.0:
-        raise InputError(f"fraction: must be between 0 and 1, got {fraction}")
-    vehicles = np.unique(traj["vehicle"].to_numpy())
-    if vehicles.size < 2:
-        raise InputError(f"held-out split needs at least 2 vehicles, the data has {vehicles.size}")
-    n_test = int(np.clip(round(fraction * vehicles.size), 1, vehicles.size - 1))
-    rng = np.random.default_rng(seed)
-    test_ids = rng.choice(vehicles, size=n_test, replace=False)
-    is_test = np.isin(traj["vehicle"].to_numpy(), test_ids)
-    return traj.loc[~is_test].reset_index(drop=True), traj.loc[is_test].reset_index(drop=True)
+# heldout_split and score_policy live in tasks (inference's model comparison uses them too)
+from mergeirl.tasks import (  # noqa: F401
+    PROB_FLOOR,
+    check_bounds,
+    heldout_split,
+    score_policy,
+    section_of,
+    task_counts,
+    whole_road,
+)
 
 
 def uniform_policy(n_tasks: int, n_states: int, n_actions: int) -> np.ndarray:
@@ -77,34 +67,6 @@ def empirical_policy(N: np.ndarray, smoothing: float = 1.0) -> np.ndarray:
         raise InputError(f"smoothing: must be positive, got {smoothing}")
     N = np.asarray(N, dtype=np.float64)
     return (N + smoothing) / (N.sum(axis=-1, keepdims=True) + N.shape[-1] * smoothing)
-
-
-def score_policy(policy: np.ndarray, test: pd.DataFrame, bounds: Any) -> dict[str, float | int]:
-    """Log-likelihood per step and action accuracy of ``policy`` (M, S, A) over the frames
-    of ``test`` that lie in one of ``bounds``' sections (frames off the road feed no task).
-
-    Ties in the argmax go to the lowest action index.  With no scored frame both scores
-    are NaN and ``steps`` is 0.
-    """
-    b = check_bounds(bounds)
-    policy = np.asarray(policy, dtype=np.float64)
-    if policy.ndim != 3 or policy.shape[0] != b.shape[0]:
-        raise InputError(f"policy has shape {policy.shape}, expected ({b.shape[0]}, S, A)")
-    m = section_of(test["y"].to_numpy(), b)
-    keep = m >= 0
-    m = m[keep]
-    s = test["state"].to_numpy()[keep].astype(np.int64)
-    a = test["action"].to_numpy()[keep].astype(np.int64)
-    steps = int(m.size)
-    if steps == 0:
-        return {"loglik_per_step": float("nan"), "accuracy": float("nan"), "steps": 0}
-    rows = policy[m, s]
-    p = rows[np.arange(steps), a]
-    return {
-        "loglik_per_step": float(np.mean(np.log(np.maximum(p, PROB_FLOOR)))),
-        "accuracy": float(np.mean(rows.argmax(axis=1) == a)),
-        "steps": steps,
-    }
 
 
 def policy_error(policy: np.ndarray, bounds: Any, true_policy: np.ndarray, true_bounds: Any,

@@ -8,6 +8,8 @@ counts those pieces (the thesis's N_m).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pandas as pd
 
@@ -58,3 +60,52 @@ def task_counts(traj: pd.DataFrame, bounds: object, n_states: int, n_actions: in
 def whole_road() -> np.ndarray:
     """The whole road as one task, used when a run has no ``sections.json``."""
     return np.array([ROAD])
+
+
+# Probabilities are floored here before the log so that a policy that gives an observed
+# action probability 0 scores a large finite penalty instead of -inf (JSON has no -inf).
+PROB_FLOOR = 1e-300
+
+
+def heldout_split(traj: pd.DataFrame, fraction: float = 0.2, seed: int = 0
+                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(train, test) frames, split by vehicle: ``fraction`` of the vehicles (at least one,
+    at most all but one) drawn without replacement with ``numpy.random.default_rng(seed)``."""
+    if not 0.0 < fraction < 1.0:
+        raise InputError(f"fraction: must be between 0 and 1, got {fraction}")
+    vehicles = np.unique(traj["vehicle"].to_numpy())
+    if vehicles.size < 2:
+        raise InputError(f"held-out split needs at least 2 vehicles, the data has {vehicles.size}")
+    n_test = int(np.clip(round(fraction * vehicles.size), 1, vehicles.size - 1))
+    rng = np.random.default_rng(seed)
+    test_ids = rng.choice(vehicles, size=n_test, replace=False)
+    is_test = np.isin(traj["vehicle"].to_numpy(), test_ids)
+    return traj.loc[~is_test].reset_index(drop=True), traj.loc[is_test].reset_index(drop=True)
+
+
+def score_policy(policy: np.ndarray, test: pd.DataFrame, bounds: Any) -> dict[str, float | int]:
+    """Log-likelihood per step and action accuracy of ``policy`` (M, S, A) over the frames
+    of ``test`` that lie in one of ``bounds``' sections (frames off the road feed no task).
+
+    Ties in the argmax go to the lowest action index.  With no scored frame both scores
+    are NaN and ``steps`` is 0.
+    """
+    b = check_bounds(bounds)
+    policy = np.asarray(policy, dtype=np.float64)
+    if policy.ndim != 3 or policy.shape[0] != b.shape[0]:
+        raise InputError(f"policy has shape {policy.shape}, expected ({b.shape[0]}, S, A)")
+    m = section_of(test["y"].to_numpy(), b)
+    keep = m >= 0
+    m = m[keep]
+    s = test["state"].to_numpy()[keep].astype(np.int64)
+    a = test["action"].to_numpy()[keep].astype(np.int64)
+    steps = int(m.size)
+    if steps == 0:
+        return {"loglik_per_step": float("nan"), "accuracy": float("nan"), "steps": 0}
+    rows = policy[m, s]
+    p = rows[np.arange(steps), a]
+    return {
+        "loglik_per_step": float(np.mean(np.log(np.maximum(p, PROB_FLOOR)))),
+        "accuracy": float(np.mean(rows.argmax(axis=1) == a)),
+        "steps": steps,
+    }

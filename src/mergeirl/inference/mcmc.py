@@ -433,28 +433,6 @@ def _map_chains(job: Any, n: int, *, workers: int | None, scheduler: str | None,
 # Model comparison: does car A change policy along the road? (the thesis's hypothesis)
 
 
-def heldout_split(traj: Any, fraction: float = 0.2, seed: int = 0) -> tuple[Any, Any]:
-    """Split car-A frames by vehicle (seeded): a fit never sees its held-out vehicles."""
-    vehicles = np.unique(traj["vehicle"].to_numpy())
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
-    n_test = max(1, int(round(fraction * vehicles.size)))
-    test = rng.choice(vehicles, size=n_test, replace=False)
-    is_test = np.isin(traj["vehicle"].to_numpy(), test)
-    return traj[~is_test], traj[is_test]
-
-
-def heldout_loglik(policy: np.ndarray, test: Any, bounds: np.ndarray) -> tuple[float, int]:
-    """Sum of log pi_m(a|s) over held-out frames inside the road, and their number."""
-    from mergeirl.tasks import section_of
-
-    m = section_of(test["y"].to_numpy(), bounds)
-    keep = m >= 0
-    s = test["state"].to_numpy()[keep]
-    a = test["action"].to_numpy()[keep]
-    p = policy[m[keep], s, a]
-    return float(np.sum(np.log(np.maximum(p, 1e-300)))), int(keep.sum())
-
-
 def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
                      extra: dict[int, np.ndarray] | None = None, fraction: float = 0.2,
                      seed: int = 0, chains: int = 1, warmup: int = 60, draws: int = 30,
@@ -469,7 +447,7 @@ def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
     (e.g. the run's own sections).  Higher is better; ``preferred`` is the best K.
     """
     from mergeirl import sections as sec
-    from mergeirl.tasks import task_counts
+    from mergeirl.tasks import heldout_split, score_policy, task_counts
 
     train, test = heldout_split(traj, fraction, seed)
     ss = mdp.statespace
@@ -487,8 +465,9 @@ def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
         N, n_traj = task_counts(train, b, ss.n_states, ss.n_actions)
         res = fit(N, n_traj, mdp, seed=seed, chains=chains, warmup=warmup, draws=draws,
                   divide=divide, progress=progress, **options)
-        ll, steps = heldout_loglik(res.policy_mean, test, b)
-        scores[str(k)] = ll / max(steps, 1)
+        scored = score_policy(res.policy_mean, test, b)
+        steps = int(scored["steps"])
+        scores[str(k)] = float(scored["loglik_per_step"])
         bounds_used[str(k)] = b.tolist()
     preferred = int(max(scores, key=lambda key: scores[key]))
     return {"scores": scores, "preferred": preferred, "score": "heldout_loglik",
