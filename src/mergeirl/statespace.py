@@ -50,7 +50,7 @@ def _check_edges(name: str, edges: Any) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StateSpace:
     """Bin edges (inner edges, ascending) and the finite ranges used to close the open bins.
 
@@ -80,6 +80,18 @@ class StateSpace:
             if not (lo < edges[0] and hi > edges[-1]):
                 raise InputError(f"state space: {nm} {[lo, hi]} must enclose all edges")
             object.__setattr__(self, nm, (lo, hi))
+
+    def __eq__(self, other: object) -> bool:
+        # dataclass equality would compare the edge arrays with ==, which numpy cannot reduce
+        if not isinstance(other, StateSpace):
+            return NotImplemented
+        a, b = self.to_dict(), other.to_dict()
+        a.pop("name"), b.pop("name")
+        return a == b
+
+    def __hash__(self) -> int:
+        d = self.to_dict()
+        return hash(tuple(tuple(v) for k, v in sorted(d.items()) if k != "name"))
 
     # sizes -------------------------------------------------------------------------------
     @property
