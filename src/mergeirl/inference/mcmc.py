@@ -55,7 +55,7 @@ from __future__ import annotations
 import functools
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -111,7 +111,6 @@ class MCMCResult:
     config: MCMCConfig
     seed: int
     seconds: float
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         n = self.c_trace.shape[0] * self.c_trace.shape[1]
@@ -135,7 +134,6 @@ class MCMCResult:
             "num_steps_mean": self.num_steps_mean.tolist(),
             "divergences": self.divergences.astype(int).tolist(),
             "diagnostics": self.diagnostics,
-            **self.extra,
         }
 
 
@@ -416,12 +414,9 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
 
 def _map_chains(job: Any, n: int, *, workers: int | None, scheduler: str | None, progress: bool):
     """Run chains through the shared backend (in order); in-process shows numpyro's bar."""
-    try:
-        from mergeirl.inference.backends import map_blocks
-    except ImportError:  # pragma: no cover - the backend module is part of the package
-        map_blocks = None
-    in_process = (workers is None or workers <= 1) and scheduler is None
-    if in_process or map_blocks is None:
+    from mergeirl.inference.backends import map_blocks
+
+    if (workers is None or workers <= 1) and scheduler is None:
         for i in range(n):
             yield i, job(i, progress=progress)
         return
