@@ -503,3 +503,21 @@ def test_killed_run_resumes_to_the_same_numbers(ss: StateSpace, T: np.ndarray,
         for k in ("reward_mean", "policy", "policy_mean", "c_mean", "log_weights_top",
                   "log_evidence", "ess"):
             assert np.array_equal(a[k], b[k]), k
+
+
+def test_low_ess_warning_is_given_once(ss: StateSpace, T: np.ndarray, tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """lw_run warns Python callers once (no stderr copy); the command prints one line."""
+    run = write_run(tmp_path / "whole", ss, T, simulate(T, 10, 30, seed=4), bounds=None)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = lw.lw_run(run, samples=300, seed=0, divide=False, block_size=100,
+                            progress=False)
+    low = [w for w in caught if issubclass(w.category, lw.LowESSWarning)]
+    assert summary["ess"] < lw.ESS_WARN and len(low) == 1
+    assert capsys.readouterr().err.count("effective sample size") == 0
+    rc = cli.main(["infer", str(run), "--method", "lw", "--samples", "300", "--seed", "0",
+                   "--no-divide", "--block-size", "100", "--no-progress"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert err.count("effective sample size") == 1 and err.startswith("warning: ")

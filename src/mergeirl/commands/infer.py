@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import sys
 import warnings
 from typing import Any
 
@@ -91,8 +92,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
 def main(args: argparse.Namespace) -> int:
     from mergeirl.inference.lw import LowESSWarning, sigterm_as_interrupt
 
-    # lw_run prints the low-ESS warning as one clean line; the warnings module's copy would
-    # repeat it with a source location.
+    # The low-ESS warning is printed below as one clean line; the warnings module's copy
+    # would repeat it with a source location.
     warnings.simplefilter("ignore", LowESSWarning)
     method = args.method or default_method()
     common = {"seed": args.seed, "workers": args.workers, "scheduler": args.scheduler,
@@ -116,6 +117,8 @@ def main(args: argparse.Namespace) -> int:
             if args.divide is not None:
                 extra["divide"] = args.divide
             summary = mcmc_run(args.run, **common, **extra)
+    if summary.get("warning"):
+        sys.stderr.write(f"warning: {summary['warning']}\n")
     for line in summary_lines(summary):
         print(line)
     print(summary.get("posterior", f"{args.run}/posterior.npz"))

@@ -33,7 +33,6 @@ from __future__ import annotations
 import functools
 import math
 import signal
-import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -992,8 +991,8 @@ def lw_run(run: Path | str, *, samples: int = 500_000, seed: int = 0, proposal: 
               workers=workers, scheduler=scheduler, progress=progress, restart=restart,
               c_free=c_free, block_size=block_size, threads=threads,
               checkpoint=run / CHECKPOINT_NAME, checkpoint_every=checkpoint_every, **options)
-    if res.warning:
-        sys.stderr.write(f"warning: {res.warning}\n")
+    # The warning reaches Python callers once, as the LowESSWarning raised by ``fit``; the
+    # command line prints it as one line (mergeirl.commands.infer).
     summary = res.summary()
     summary.update({"bounds": bounds.tolist(), "n_traj": n_traj.tolist(),
                     "frames_per_task": N.sum(axis=(1, 2)).astype(int).tolist()})

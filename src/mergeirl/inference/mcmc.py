@@ -37,14 +37,16 @@ each task's log-likelihood by its number of trajectories, as the thesis does.
 Chains run independently (one task each) through :mod:`mergeirl.inference.backends`, so
 the same seed gives the same draws in-process, on a local Dask cluster or on a remote one.
 
-What mixes and what does not (measured; see ``benchmarks/bench_mcmc.py`` and the README).
-The posterior mean policy is close to the truth at visited states and two seeds agree,
-but the chains do not converge by split R-hat: with the prior's small Dirichlet
-concentrations (alpha ~ 0.1) every reward row has integrable spikes at the faces
-``rho[s, a] = 0``, and in these coordinates the entries near the face lie in exponentially
-thin shells next to the smallest-reward entry (a funnel whose neck is ``u``).  NUTS's step
-size collapses to ~1e-3 and every trajectory hits the maximum tree depth.  Treat the
-R-hat/ESS in ``summary.json`` as the honest verdict on a run.
+What mixes and what does not (measured; see ``benchmarks/bench_mcmc.py``,
+``benchmarks/diag_mcmc_geometry.py`` and the README).  The posterior mean policy is close
+to the truth at visited states and two seeds agree, but the chains do not converge by
+split R-hat.  The cause is the prior's small Dirichlet concentrations (alpha ~ 0.1): the
+reward of an action never taken at a state has an integrable spike ``(alpha - 1) log rho``
+at its face ``rho = 0`` that the data do not resist, so in logit coordinates leapfrog
+trajectories slide onto the face (even with c fixed and only well-visited states
+sampled); with ``u`` the smallest reward's face is a funnel; and integrating c out
+instead leaves cusps where the smallest rewards tie.  Such entries need log-reward
+coordinates.  Treat the R-hat/ESS in ``summary.json`` as the honest verdict on a run.
 
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
 ``diagnostics`` (split R-hat, effective sample size; Gelman et al., *BDA3*, 11.4-11.5).
