@@ -9,6 +9,11 @@ Prints one JSON object.  On simulated thesis-size 3-section data (the same as
   leapfrog trajectory the first reward entry x = c rho to leave the support, with its
   state's visit count and x along the way: the Dirichlet's integrable spike
   (alpha - 1) log x pulls low-data entries onto the face x = 0.
+* ``no_face_terms``: the shipped chart (``c = c_min(ell) + exp(u)``) with every Dirichlet
+  face term ``(alpha - 1) log rho`` removed: NUTS still stalls, because the Jacobian's
+  ``c^-(S(A-1))`` presses c onto ``c_min(ell) = -A min D(ell)``, a maximum of linear
+  functions, so the log density has kinks of ~S(A-1) A / c per unit logit wherever the
+  smallest reward changes entry.
 * ``collapsed_c``: c integrated out numerically per task (a log-spaced grid in
   c - c_min, with the analytic lower tail), which removes the walls; the marginal then has
   cusps |delta|^(2 alpha) where the smallest rewards tie, and NUTS's step size collapses.
@@ -36,6 +41,7 @@ def main() -> int:
     jax = mcmc._jax()
     import jax.numpy as jnp
     from jax.scipy.special import gammaln, logsumexp
+    from numpyro.diagnostics import split_gelman_rubin
     from numpyro.infer import MCMC, NUTS
 
     with tempfile.TemporaryDirectory() as d:
@@ -117,6 +123,44 @@ def main() -> int:
         ends.append(end)
     fixed["trajectories"] = ends
     out["fixed_c"] = fixed
+
+    # --- the shipped chart without the Dirichlet face terms ------------------------------
+
+    def pot_no_faces(p):
+        ell, c, _ = derived(p)
+        alpha, beta = jnp.exp(p["log_alpha"]), jnp.exp(p["log_beta"])
+        val = (jnp.sum(Nj * jax.nn.log_softmax(ell, axis=2))
+               + M * jnp.sum(gammaln(A * alpha) - A * gammaln(alpha))
+               + jnp.sum(jnp.log(beta) - beta * c) + jnp.sum(-S * (A - 1) * jnp.log(c) + p["u"])
+               + jnp.sum(jnp.log(10.0) - 10.0 * alpha + p["log_alpha"])
+               + jnp.log(5.0) - 5.0 * beta + p["log_beta"])
+        return -val
+
+    traces, steps = [], []
+    t0 = time.perf_counter()
+    for chain in range(2):
+        init = dict(start)
+        init["z"] = init["z"] + 0.1 * jnp.asarray(np.random.default_rng(chain).normal(size=init["z"].shape))
+        mc = MCMC(NUTS(potential_fn=pot_no_faces, max_tree_depth=6), num_warmup=150,
+                  num_samples=100, num_chains=1, progress_bar=False)
+        mc.run(jax.random.PRNGKey(chain), init_params=init, extra_fields=("adapt_state.step_size",))
+        steps.append(float(np.asarray(mc.get_extra_fields()["adapt_state.step_size"])[-1]))
+        draws = mc.get_samples()
+        pi = jax.lax.map(lambda q: jax.nn.softmax(derived(q)[0], axis=2), draws)
+        traces.append(np.asarray(pi)[:, visits >= 100, :].reshape(100, -1))
+        if chain == 0:  # entries pressed onto the floor min D at the last draw: the ridge
+            D = np.asarray(D_of(derived({k: v[-1] for k, v in draws.items()})[0]))
+            gap = D - D.min(axis=(1, 2), keepdims=True)
+            near = [np.nonzero(gap[m] < 1e-2) for m in range(M)]
+            ridge = {"entries_within_0.01_of_min_D": [int(n[0].size) for n in near],
+                     "their_state_visits": [sorted(visits[m, n[0]].astype(int).tolist())
+                                            for m, n in enumerate(near)]}
+    rhat = np.asarray(split_gelman_rubin(np.stack(traces)))
+    out["no_face_terms"] = {"chains": 2, "draws": 100, "step_size": steps,
+                            "policy_rhat_max": float(np.nanmax(rhat)),
+                            "policy_rhat_frac_below_1.05": float(np.mean(rhat <= 1.05)),
+                            **ridge,
+                            "seconds": time.perf_counter() - t0}
 
     if "--skip-collapsed" in sys.argv:
         print(json.dumps(out, indent=1))

@@ -44,9 +44,12 @@ split R-hat.  The cause is the prior's small Dirichlet concentrations (alpha ~ 0
 reward of an action never taken at a state has an integrable spike ``(alpha - 1) log rho``
 at its face ``rho = 0`` that the data do not resist, so in logit coordinates leapfrog
 trajectories slide onto the face (even with c fixed and only well-visited states
-sampled); with ``u`` the smallest reward's face is a funnel; and integrating c out
-instead leaves cusps where the smallest rewards tie.  Such entries need log-reward
-coordinates.  Treat the R-hat/ESS in ``summary.json`` as the honest verdict on a run.
+sampled).  Even without the face terms the chains stall: ``c^-(S(A-1))`` presses c onto
+``c_min(ell)``, a maximum of linear functions, so the log density has kinks of about
+``S (A-1) A / c`` per unit logit where the smallest reward changes entry; integrating c
+out instead leaves cusps there.  The posterior over policies is itself not smooth at
+these ties, so a sampler that converges needs charts that follow the floor or a method
+built for piecewise-smooth targets.  Treat the R-hat/ESS in ``summary.json`` as the honest verdict on a run.
 
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
 ``diagnostics`` (split R-hat, effective sample size; Gelman et al., *BDA3*, 11.4-11.5).
