@@ -1,13 +1,13 @@
-"""Why NUTS does not mix on the thesis's posterior (issue 5): two controlled experiments.
+"""Why NUTS does not mix on the thesis's posterior (issue 5): three controlled experiments.
 
 Prints one JSON object.  On simulated thesis-size 3-section data (the same as
 ``bench_mcmc.py``), starting from the whitened empirical policy:
 
 * ``fixed_c``: c held fixed (1.3 x its value at the start) and only the logits of states
   visited >= 100 times sampled (the rest frozen), so neither the funnel in c nor the free
-  logits of sparse states can be the cause.  Reports NUTS's divergences, and for one
-  leapfrog trajectory the first reward entry x = c rho to leave the support, with its
-  state's visit count and x along the way: the Dirichlet's integrable spike
+  logits of sparse states can be the cause.  Reports NUTS's divergences, and for five
+  leapfrog trajectories from the last draw the first reward entry x = c rho to leave the
+  support, with its state's visit count and x along the way: the Dirichlet's integrable spike
   (alpha - 1) log x pulls low-data entries onto the face x = 0.
 * ``no_face_terms``: the shipped chart (``c = c_min(ell) + exp(u)``) with every Dirichlet
   face term ``(alpha - 1) log rho`` removed: NUTS still stalls, because the Jacobian's
@@ -16,9 +16,10 @@ Prints one JSON object.  On simulated thesis-size 3-section data (the same as
   smallest reward changes entry.
 * ``collapsed_c``: c integrated out numerically per task (a log-spaced grid in
   c - c_min, with the analytic lower tail), which removes the walls; the marginal then has
-  cusps |delta|^(2 alpha) where the smallest rewards tie, and NUTS's step size collapses.
+  integrable spikes |delta|^(2 alpha - 1) where the two smallest rewards tie (delta their
+  gap, alpha < 1/2), and NUTS's step size collapses.
 
-    .venv/bin/python benchmarks/diag_mcmc_geometry.py > geometry.json
+    .venv/bin/python benchmarks/diag_mcmc_geometry.py [--skip-collapsed] > geometry.json
 """
 
 from __future__ import annotations
