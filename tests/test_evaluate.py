@@ -143,6 +143,40 @@ def test_evaluate_without_truth(tmp_path, monkeypatch):
     assert out["truth"] is None and "truth" not in out["heldout"]
 
 
+def test_evaluate_run_finds_sections_on_training_vehicles_only(tmp_path, monkeypatch):
+    """Held-out vehicles must not choose the sections they are scored on."""
+    from mergeirl.io import write_parquet
+    from mergeirl.sections import find_bounds, sections_run
+
+    made = synthetic_run(tmp_path, n_vehicles=60, frames=150)
+    sections_run(tmp_path)  # split-merge, the thesis's method
+    config = json.loads((tmp_path / "sections.json").read_text())["config"]
+    run_bounds = json.loads((tmp_path / "sections.json").read_text())["bounds"]
+    rec = _Recorder()
+    monkeypatch.setattr(ev, "_default_fitter", rec)
+    out = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False)
+    train, test = ev.heldout_split(made["traj"], 0.25, 3)
+    expected = find_bounds(train, 154, 7, config)
+    assert out["bounds_from"] == "training vehicles" and out["bounds_all_vehicles"] == run_bounds
+    assert out["bounds"] == expected.tolist()
+    N_train, _ = task_counts(train, expected, 154, 7)
+    assert np.array_equal(rec.calls[0]["N"], N_train)
+
+    # give the held-out vehicles a behaviour change at 600 ft and find the run's sections
+    # again on all vehicles: they now cut there, the evaluation's sections do not move
+    traj = made["traj"].copy()
+    held = traj["vehicle"].isin(test["vehicle"].unique()).to_numpy()
+    traj.loc[held, "action"] = np.where(traj.loc[held, "y"] < 600, 0, 6)
+    write_parquet(tmp_path / "trajectories.parquet", traj)
+    leaked = sections_run(tmp_path)["bounds"]
+    assert any(abs(lo - 600) <= 25 for lo, _ in leaked[1:]) and leaked != out["bounds"]
+    again = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False)
+    assert again["bounds"] == out["bounds"] and again["bounds_all_vehicles"] == leaked
+
+    kept = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False, keep_sections=True)
+    assert kept["bounds"] == leaked and kept["bounds_from"].startswith("all vehicles")
+
+
 def test_load_truth_rejects_bad_files(tmp_path):
     p = tmp_path / "t.json"
     write_json(p, {"bounds": [[0, 1200]]})
@@ -172,3 +206,12 @@ def test_evaluate_command_bad_arguments(tmp_path, capsys, argv):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "error" in err
 
+
+
+def test_evaluate_command_keep_sections(tmp_path, monkeypatch, capsys):
+    synthetic_run(tmp_path, n_vehicles=30, frames=80)
+    monkeypatch.setattr(ev, "_default_fitter", _Recorder())
+    assert cli_main(["evaluate", str(tmp_path), "--keep-sections", "--quiet"]) == 0
+    saved = json.loads((tmp_path / "evaluation.json").read_text())
+    assert saved["config"]["keep_sections"] is True
+    assert saved["bounds_from"].startswith("all vehicles")

@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mergeirl import cli
+from mergeirl.errors import InputError
 from mergeirl.io import save_npz, write_json, write_parquet
 from mergeirl.runfolder import SECTIONS_JSON, load_bounds
 from mergeirl.sections import (
@@ -22,6 +23,7 @@ from mergeirl.sections import (
     atoms_to_ft,
     check_tiling,
     cluster_spreads,
+    find_bounds,
     fold_counts,
     hellinger,
     loglik,
@@ -412,6 +414,37 @@ def test_sections_run_writes_sections_json(tmp_path, method):
         assert "rule" in data["config"]["adjust"] and data["scores"]["rounds"]
         assert len(data["scores"]["spread"]) == len(data["bounds"])
     assert res["bounds"] == data["bounds"]
+
+
+@pytest.mark.parametrize("method,options", [
+    ("splitmerge", {"epsilon": 0.25, "delta": 0.3, "min_length_ft": 80.0}),
+    ("segment", {"max_sections": 5, "alpha": 1.0, "segment_min_length_ft": 50.0, "seed": 4}),
+])
+def test_find_bounds_repeats_a_recorded_run(tmp_path, method, options):
+    """The config a sections.json records reproduces its bounds; on other data it is re-applied."""
+    df = synth(11, (0.0, 300.0, 700.0, 1200.0), n_vehicles=300)
+    run = make_run(tmp_path, df)
+    res = sections_run(run, method=method, **options)
+    ss = thesis()
+    again = find_bounds(df, ss.n_states, ss.n_actions, res["config"])
+    assert np.array_equal(again, np.asarray(res["bounds"]))
+    # on part of the data the same settings run afresh (not the recorded bounds copied)
+    part = df[df["vehicle"] < 120]
+    sub = find_bounds(part, ss.n_states, ss.n_actions, res["config"])
+    assert_tiles(sub.tolist())
+    counts = atom_counts(part["y"].to_numpy(), part["state"].to_numpy(), part["action"].to_numpy(),
+                         ss.n_states, ss.n_actions)
+    if method == "segment":
+        seg = segment(counts, max_sections=5, alpha=1.0, min_atoms=20, seed=4,
+                      folds=fold_counts(part["y"].to_numpy(), part["state"].to_numpy(),
+                                        part["action"].to_numpy(), part["vehicle"].to_numpy(),
+                                        ss.n_states, ss.n_actions, seed=4))
+        assert np.array_equal(sub, np.asarray(seg.bounds))
+    else:
+        raw = split_merge(counts, epsilon=0.25, delta=0.3)
+        assert np.array_equal(sub, np.asarray(atoms_to_ft(adjust(raw, counts, min_length_ft=80.0))))
+    with pytest.raises(InputError, match="unknown method"):
+        find_bounds(df, ss.n_states, ss.n_actions, {"method": "kmeans"})
 
 
 def test_command_prints_the_table_and_the_path(tmp_path, capsys):

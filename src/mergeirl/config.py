@@ -7,7 +7,7 @@ Tables (each optional in a user's file; a missing key takes its default):
   discount 0.99.
 * ``[sections]`` -- split-and-merge clustering (Ch. 3): atoms of 2.5 ft, epsilon 0.2,
   delta 0.32.
-* ``[infer]`` -- the method (``mcmc``, the sampler that converges, by default; ``lw`` the
+* ``[infer]`` -- the method (``mcmc``, NUTS in policy-logit coordinates, by default; ``lw`` the
   thesis's likelihood weighting) and the seed, with one sub-table per method,
   ``[infer.lw]`` (500,000 prior samples, likelihood divided by N_m: Figs 4.4-4.6) and
   ``[infer.mcmc]``.

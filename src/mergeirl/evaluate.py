@@ -21,6 +21,7 @@ at each visited state, matched by road position) and the section-bound error.
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from collections.abc import Callable
@@ -35,13 +36,14 @@ from mergeirl.io import read_json, write_json
 from mergeirl.mdp import MDP
 from mergeirl.runfolder import (
     EVALUATION_JSON,
+    SECTIONS_JSON,
     SUMMARY_JSON,
     load_bounds,
     load_mdp,
     load_trajectories,
     require_run,
 )
-from mergeirl.sections import hellinger  # Eq 3.1, the one definition
+from mergeirl.sections import find_bounds, hellinger  # Eq 3.1, the one definition
 
 # heldout_split and score_policy live in tasks (inference's model comparison uses them too)
 from mergeirl.tasks import (  # noqa: F401
@@ -143,22 +145,31 @@ def _summary_of(result: Any) -> dict[str, Any]:
 
 def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.ndarray] | None = None,
              fraction: float = 0.2, split_seed: int = 0, method: str = "mcmc", smoothing: float = 1.0,
-             fitter: Fitter | None = None, progress: bool = True, **fit_options: Any) -> dict[str, Any]:
+             fitter: Fitter | None = None, progress: bool = True,
+             refind: Callable[[pd.DataFrame], Any] | None = None,
+             **fit_options: Any) -> dict[str, Any]:
     """Split ``traj`` by vehicle (``fraction`` held out, seeded by ``split_seed``), fit the
     model (per section) and the pooled model (whole road) on the training vehicles with
     ``method`` and ``fit_options`` (``seed`` among them seeds the fits), and score them, the
     empirical and uniform baselines (and, with ``truth``, the true policies) on the held-out
     vehicles.  ``fitter(method, N, n_traj, mdp, **options)`` defaults to
-    :func:`mergeirl.inference.fit`.  Returns the content of ``evaluation.json``.
+    :func:`mergeirl.inference.fit`.  With ``refind(train) -> bounds`` the sections are found
+    again on the training vehicles alone (``bounds`` is then only reported, as
+    ``bounds_all_vehicles``), so that held-out vehicles do not choose their own sections.
+    Returns the content of ``evaluation.json``.
     """
     fitter = fitter or _default_fitter
-    b = check_bounds(bounds)
+    b_all = check_bounds(bounds)
+    b = b_all
     S, A = mdp.n_states, mdp.n_actions
     if truth is not None and truth["policies"].shape[1:] != (S, A):
         raise InputError(f"truth policies have {truth['policies'].shape[1:]} states x actions, "
                          f"the run's MDP has {(S, A)}")
     train, test = heldout_split(traj, fraction, split_seed)
     say = _say if progress else (lambda *_: None)
+    if refind is not None:
+        say(f"evaluate: finding the sections again on {train['vehicle'].nunique()} training vehicles")
+        b = check_bounds(refind(train))
 
     N, n_traj = task_counts(train, b, S, A)
     say(f"evaluate: fitting {method} on {train['vehicle'].nunique()} training vehicles "
@@ -207,6 +218,8 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
         "fit_options": dict(fit_options),
         "smoothing": smoothing,
         "bounds": b.tolist(),
+        "bounds_all_vehicles": b_all.tolist(),
+        "bounds_from": "training vehicles" if refind is not None else "all vehicles (the run's)",
         "fits": {
             "model": {**_summary_of(model), "wall_seconds": t_model},
             "pooled": {**_summary_of(pooled), "wall_seconds": t_pooled},
@@ -250,8 +263,13 @@ def fit_settings_of(run: Path) -> tuple[str | None, dict[str, Any]]:
 
 def evaluate_run(run: Path | str, *, truth: Path | str | None = None, fraction: float = 0.2,
                  seed: int = 0, method: str | None = None, progress: bool = True,
-                 fit_seed: int | None = None, **fit_options: Any) -> dict[str, Any]:
+                 fit_seed: int | None = None, keep_sections: bool = False,
+                 **fit_options: Any) -> dict[str, Any]:
     """:func:`evaluate` on a run folder; writes ``evaluation.json`` and returns its content.
+
+    The sections are found again on the training vehicles with the settings recorded in
+    ``sections.json`` (``keep_sections=True``, or a run without that file, uses the run's
+    bounds as they are).
 
     ``seed`` seeds the held-out split; ``fit_seed`` the refits.  ``method``, ``fit_seed`` and
     ``fit_options`` default to those recorded in the run's ``summary.json`` (the ``infer``
@@ -268,11 +286,20 @@ def evaluate_run(run: Path | str, *, truth: Path | str | None = None, fraction: 
     recorded_seed = options.pop("seed", None)
     options["seed"] = fit_seed if fit_seed is not None else (recorded_seed if recorded_seed is not None else 0)
     truth_arrays = load_truth(truth) if truth is not None else None
+    refind = None
+    sections_file = run / SECTIONS_JSON
+    if not keep_sections and sections_file.exists():
+        config = read_json(sections_file).get("config")
+        if isinstance(config, dict) and config.get("method"):
+            ss = mdp.statespace
+            refind = functools.partial(find_bounds, n_states=ss.n_states, n_actions=ss.n_actions,
+                                       config=config)
     out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, split_seed=seed,
-                   method=method, progress=progress, **options)
+                   method=method, progress=progress, refind=refind, **options)
     if truth is not None:
         out["truth"]["file"] = str(truth)
     out["config"] = {"fraction": fraction, "seed": seed, "method": method,
+                     "keep_sections": keep_sections,
                      "truth": str(truth) if truth is not None else None, "fit_options": options}
     write_json(run / EVALUATION_JSON, _finite(out))
     return out

@@ -842,6 +842,49 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     return out
 
 
+def find_bounds(traj: pd.DataFrame, n_states: int, n_actions: int,
+                config: dict[str, Any]) -> np.ndarray:
+    """Section bounds (K, 2) of ``traj`` found with the settings a ``sections.json`` records.
+
+    ``config`` is that file's ``config`` table (as written by :func:`sections_run`); the same
+    method, thresholds, adjustment rule, folds and seed are applied to other frames, e.g.
+    the training vehicles of a held-out evaluation, so that held-out vehicles do not
+    choose the sections they are scored on.
+    """
+    method = config.get("method")
+    if method not in ("splitmerge", "segment"):
+        raise InputError(f"sections config: unknown method {method!r}")
+    road = tuple(float(v) for v in config.get("road", ROAD))
+    atom = float(config.get("atom", ATOM))
+    kw: dict[str, Any] = dict(method=method, atom=atom, road=road,
+                              seed=int(config.get("seed", 0)), epsilon=EPSILON, delta=DELTA,
+                              min_length_ft=MIN_LENGTH_FT, min_support=None, max_sections=8,
+                              criterion="heldout", n_folds=5, alpha=0.5, unseen="drop",
+                              into="closest", max_rounds=50, segment_min_length_ft=0.0)
+    if method == "splitmerge":
+        adj = config.get("adjust") or {}
+        kw.update(epsilon=float(config.get("epsilon", EPSILON)),
+                  delta=float(config.get("delta", DELTA)),
+                  max_rounds=int(config.get("max_rounds", 50)),
+                  unseen=str(config.get("unseen", "drop")),
+                  min_length_ft=float(adj.get("min_length_ft", MIN_LENGTH_FT)),
+                  min_support=adj.get("min_support"), into=str(adj.get("into", "closest")))
+    else:
+        kw.update(criterion=str(config.get("criterion", "heldout")),
+                  max_sections=int(config.get("max_sections", 8)),
+                  n_folds=int(config.get("n_folds") or 5),
+                  alpha=float(config.get("alpha", 0.5)),
+                  segment_min_length_ft=float(config.get("min_length_ft") or 0.0))
+    y = traj["y"].to_numpy(np.float64)
+    try:
+        counts = atom_counts(y, traj["state"].to_numpy(), traj["action"].to_numpy(),
+                             n_states, n_actions, road=road, atom=atom)
+    except ValueError as exc:
+        raise InputError(f"sections: {exc}") from None
+    out, _ = _find_sections(counts, traj, **kw)
+    return np.asarray(out["bounds"], dtype=np.float64)
+
+
 def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsilon: float,
                    delta: float, atom: float, road: tuple[float, float], min_length_ft: float,
                    min_support: int | None, max_sections: int, criterion: str, n_folds: int,

@@ -20,6 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the held-out split (default 0)")
     parser.add_argument("--method", choices=("mcmc", "lw"), default=None,
                         help="inference method of the refits (default: the run's, else mcmc)")
+    parser.add_argument("--keep-sections", action="store_true",
+                        help="score with the run's sections as they are (found on all vehicles, "
+                             "held-out ones included) instead of finding them again on the "
+                             "training vehicles")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -31,7 +35,8 @@ def main(args: argparse.Namespace) -> int:
     if args.truth is not None and not Path(args.truth).is_file():
         raise InputError(f"{args.truth}: truth file not found")
     out = evaluate_run(args.run, truth=args.truth, fraction=args.fraction, seed=args.seed,
-                       method=args.method, progress=not args.quiet)
+                       method=args.method, progress=not args.quiet,
+                       keep_sections=args.keep_sections)
     print(json.dumps({"heldout": out["heldout"], "accuracy": out["accuracy"]}, indent=2,
                      default=str))
     if out.get("truth"):

@@ -1,8 +1,9 @@
 """``mergeirl infer RUN``: posterior rewards and policies per task (thesis Ch. 4).
 
 ``--method lw`` is the thesis's likelihood weighting (Figs 4.4-4.6), streamed and
-checkpointed (:func:`mergeirl.inference.lw.lw_run`); ``--method mcmc`` the converging
-sampler (:mod:`mergeirl.inference.mcmc`), the default when it is installed.
+checkpointed (:func:`mergeirl.inference.lw.lw_run`); ``--method mcmc`` NUTS in policy-logit
+coordinates (:mod:`mergeirl.inference.mcmc`; accurate posterior means, but its chains do not
+converge by R-hat: see its docstring), the default when it is installed.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A posterior that converges: NUTS in the coordinates the data identify.
+"""NUTS in the coordinates the data identify (policy logits), beyond likelihood weighting.
 
 The thesis's model (Ch. 4; DESIGN.md "Model") puts a Dirichlet prior on each task's
 reward rows ``rho_m[s, :]`` and draws ``c_m``; the policy is ``softmax(c_m Q_m)``.  Many
