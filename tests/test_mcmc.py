@@ -123,6 +123,8 @@ def test_fit_recovers_policy_and_is_reproducible():
     assert (h * w).sum() / w.sum() < 0.05
     assert np.isfinite(a.c_mean).all() and (a.c_mean > 0).all()
     assert a.summary()["diagnostics"]["monitored_entries"] == a.monitored.shape[0]
+    # the summary warns exactly when the monitored entries have not converged
+    assert ("warning" in a.summary()) == (a.diagnostics["converged"] is False)
 
 
 def test_convergence_diagnostics_detect_stuck_chains():
@@ -130,9 +132,15 @@ def test_convergence_diagnostics_detect_stuck_chains():
     good = rng.normal(size=(4, 300, 5))
     d = mcmc.convergence(good, rng.normal(size=(4, 300, 2)))
     assert d["policy_rhat_max"] < 1.05 and d["policy_ess_min"] > 300
+    assert d["converged"] is True and mcmc.convergence_warning(d) is None
     bad = good + np.arange(4)[:, None, None]
     d = mcmc.convergence(bad, rng.normal(size=(4, 300, 2)))
-    assert d["policy_rhat_max"] > 1.5
+    assert d["policy_rhat_max"] > 1.5 and d["converged"] is False
+    msg = mcmc.convergence_warning(d)
+    assert msg.startswith("mcmc chains have not converged") and "\n" not in msg
+    # one chain: R-hat undefined, convergence not judged, no warning
+    one = mcmc.convergence(good[:1], rng.normal(size=(1, 300, 2)))
+    assert one["converged"] is None and mcmc.convergence_warning(one) is None
 
 
 def test_monitored_entries_are_states_visited_often():

@@ -72,6 +72,9 @@ from mergeirl.mdp import MDP
 
 # Policy entries are monitored (R-hat, ESS) at states visited at least this often (issue 5).
 MONITOR_MIN_VISITS = 100
+# A run has converged when every monitored entry has split R-hat <= RHAT_OK and ESS >= ESS_OK.
+RHAT_OK = 1.05
+ESS_OK = 100.0
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,7 @@ class MCMCResult:
             "num_steps_mean": self.num_steps_mean.tolist(),
             "divergences": self.divergences.astype(int).tolist(),
             "diagnostics": self.diagnostics,
+            **({"warning": w} if (w := convergence_warning(self.diagnostics)) else {}),
         }
 
 
@@ -368,7 +372,22 @@ def convergence(policy_trace: np.ndarray, c_trace: np.ndarray,
     else:
         out["c_rhat"] = [float("nan")] * ct.shape[2]
     out["c_ess"] = np.asarray(effective_sample_size(ct)).tolist()
+    # None: not judged (one chain, or no state visited often enough to monitor)
+    r, e = out["policy_rhat_max"], out["policy_ess_min"]
+    out["converged"] = (bool(r <= RHAT_OK and e >= ESS_OK)
+                        if np.isfinite(r) and np.isfinite(e) else None)
     return out
+
+
+def convergence_warning(diagnostics: dict[str, Any]) -> str | None:
+    """The one-line warning for a run whose monitored policy entries have not converged."""
+    if diagnostics.get("converged") is not False:
+        return None
+    return (f"mcmc chains have not converged: policy split R-hat max "
+            f"{diagnostics.get('policy_rhat_max', float('nan')):.3g} (want <= {RHAT_OK}), "
+            f"ESS min {diagnostics.get('policy_ess_min', float('nan')):.3g} (want >= {ESS_OK:g}) "
+            f"over states visited >= {MONITOR_MIN_VISITS} times; the posterior means are "
+            f"those of where the chains are (README, 'What mixes and what does not')")
 
 
 def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 2,
