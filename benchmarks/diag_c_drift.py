@@ -43,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 # c - c_min >= exp(U_MIN): below it exp(u) underflows (a documented truncation of the u range)
 U_MIN = -700.0
 LOG_ALPHA_MIN = -50.0  # alpha >= 2e-22, for the same reason
+N_LOCAL = 6  # within-row moves per row and sweep
 
 
 @nb.njit(cache=True)
@@ -141,16 +142,15 @@ def _alpha_logdens(la, lr, M, A):
 
 
 @nb.njit(cache=True)
-def sweep(
-    ell, L, D, u, alpha, beta, N, w, Gs, a0, S, A, M, rw_scale, seed_state, acc, loc_sig, acc_loc
-):
-    # seed_state: np.random is seeded per chain in numba by np.random.seed inside caller
+def sweep(ell, L, D, u, alpha, beta, N, w, Gs, a0, S, A, M, rw_scale, acc, loc_sig, acc_loc):
+    """One sweep over every task's rows, then u, log alpha and beta (numba's np.random,
+    seeded per chain by :func:`seed`)."""
     lsm_old = np.empty(A)
     lsm_new = np.empty(A)
     e_new = np.empty(A)
     Dn = np.empty((S, A))
     for m in range(M):
-        c_old, pr_old = prior_terms(D[m], u[m], alpha, beta, S, A)
+        pr_old = prior_terms(D[m], u[m], alpha, beta, S, A)[1]
         for s in range(S):
             for kind in range(2):
                 # proposal
@@ -180,7 +180,7 @@ def sweep(
                         Dn[t, a] = D[m, t, a] + dL * Gs[s, t, a]
                 for a in range(A):
                     Dn[s, a] += e_new[a] - ell[m, s, a]
-                c_new, pr_new = prior_terms(Dn, u[m], alpha, beta, S, A)
+                pr_new = prior_terms(Dn, u[m], alpha, beta, S, A)[1]
                 logsoftmax_row(ell[m, s], lsm_old)
                 logsoftmax_row(e_new, lsm_new)
                 dlik = 0.0
@@ -197,7 +197,7 @@ def sweep(
                     D[m] = Dn
                     pr_old = pr_new
                     acc[kind, m, s] += 1
-        local_moves(ell[m], D[m], u[m], alpha, N[m], w[m], S, A, 6, loc_sig[m], acc_loc[m])
+        local_moves(ell[m], D[m], u[m], alpha, N[m], w[m], S, A, N_LOCAL, loc_sig[m], acc_loc[m])
         # u: slice sampling (stepping out, width 2)
         cur = u[m]
         c0, f0 = prior_terms(D[m], cur, alpha, beta, S, A)
@@ -266,29 +266,13 @@ def loglik_task(ell_m, N_m, w_m):
     return w_m * float((N_m * (z - np.log(np.exp(z).sum(1, keepdims=True)))).sum())
 
 
-def floor_move(
-    m,
-    ell,
-    L,
-    D,
-    u,
-    alpha,
-    beta,
-    N,
-    w,
-    T,
-    K0,
-    Pbar,
-    g,
-    IK,
-    cand,
-    rich_unused,
-    sig,
-    rng,
-    stats,
-    tau=0.02,
-):
-    """Scale c and the sparse rows' D together (their rewards rho = 1/A + D/c stay fixed)."""
+def floor_move(m, ell, L, D, u, alpha, beta, model, cand, sig, rng, stats, tau=0.02):
+    """Scale c and the sparse rows' D together (their rewards rho = 1/A + D/c stay fixed).
+
+    ``model`` holds the fixed arrays (N, w, T, K0, Pbar, g, IK); ``cand`` the task's sparse
+    rows, of which those whose smallest reward is below ``tau`` are scaled.
+    """
+    N, w, T, K0, Pbar, g, IK = (model[k] for k in ("N", "w", "T", "K0", "Pbar", "g", "IK"))
     M, S, A = N.shape
     r = float(np.exp(sig * rng.normal()))
 
@@ -353,9 +337,10 @@ def run_chain(data, chain, sweeps, every, seed0=0, n_sparse=20, floor_sig=0.05, 
     rng = np.random.default_rng(np.random.SeedSequence(seed0, spawn_key=(chain, 1)))
     ell = data["mu"] + 0.1 * rng.normal(size=data["mu"].shape)
     ell -= ell.mean(2, keepdims=True)
+    from mergeirl.inference.mcmc import inverse_bellman_d
+
     L = ell.max(2)
-    k0 = np.einsum("st,mt->ms", K0, L)
-    D = ell + k0[..., None] - g * np.einsum("sat,mt->msa", T, L + k0)
+    D = inverse_bellman_d(ell, T, K0, g)
     u, alpha, beta = np.zeros(M), np.full(S, 0.1), 0.2
     w = data["weight"].astype(float)
     n_s = N.sum(2)
@@ -363,7 +348,7 @@ def run_chain(data, chain, sweeps, every, seed0=0, n_sparse=20, floor_sig=0.05, 
     acc = np.zeros((2, M, S))
     loc_sig, acc_loc = np.full((M, S), 1.5), np.zeros((M, S))
     seed(int(np.random.SeedSequence(seed0, spawn_key=(chain,)).generate_state(1)[0] % (2**31)))
-    Pbar, IK = T.mean(1), np.eye(S) + K0
+    model = {"N": N, "w": w, "T": T, "K0": K0, "Pbar": T.mean(1), "g": g, "IK": np.eye(S) + K0}
     frng = np.random.default_rng(np.random.SeedSequence(seed0, spawn_key=(chain, 2)))
     stats = np.zeros(3)
     sparse = [np.nonzero(n_s[m] < n_sparse)[0] for m in range(M)]
@@ -380,32 +365,10 @@ def run_chain(data, chain, sweeps, every, seed0=0, n_sparse=20, floor_sig=0.05, 
             )
         if it == sweeps:
             break
-        beta = sweep(
-            ell, L, D, u, alpha, beta, N, w, Gs, 0.5, S, A, M, rw, 0, acc, loc_sig, acc_loc
-        )
+        beta = sweep(ell, L, D, u, alpha, beta, N, w, Gs, 0.5, S, A, M, rw, acc, loc_sig, acc_loc)
         for m in range(M):
             for _ in range(n_floor):
-                floor_move(
-                    m,
-                    ell,
-                    L,
-                    D,
-                    u,
-                    alpha,
-                    beta,
-                    N,
-                    w,
-                    T,
-                    K0,
-                    Pbar,
-                    g,
-                    IK,
-                    sparse[m],
-                    None,
-                    floor_sig,
-                    frng,
-                    stats,
-                )
+                floor_move(m, ell, L, D, u, alpha, beta, model, sparse[m], floor_sig, frng, stats)
     rich = n_s >= 100
     return {
         "c_every": trace,
@@ -413,6 +376,7 @@ def run_chain(data, chain, sweeps, every, seed0=0, n_sparse=20, floor_sig=0.05, 
             "independence": float(acc[0][rich].mean() / sweeps),
             "random_walk": float(acc[1][rich].mean() / sweeps),
         },
+        "acceptance_within_row_moves": float(acc_loc.sum() / (sweeps * M * S * N_LOCAL)),
         "floor_moves": {
             "accepted": int(stats[0]),
             "evaluated": int(stats[2]),

@@ -56,10 +56,8 @@ def main() -> int:
     mu, B, g = jnp.asarray(data["mu"]), jnp.asarray(data["B"]), float(data["gamma"])
     visits = N.sum(axis=2)
 
-    def D_of(ell):  # the inverse Bellman map's D (mcmc module docstring)
-        L = ell.max(axis=2)
-        k0 = jnp.einsum("st,mt->ms", K0, L)
-        return ell + k0[..., None] - g * jnp.einsum("sat,mt->msa", T, L + k0)
+    def D_of(ell):
+        return mcmc.inverse_bellman_d(ell, T, K0, g, xp=jnp)
 
     def dirichlet(log_rho, alpha):
         return jnp.sum(gammaln(A * alpha) - A * gammaln(alpha) + (alpha - 1.0) * log_rho.sum(axis=2))

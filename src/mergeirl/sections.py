@@ -56,6 +56,7 @@ policies are only 0.23 and 0.37 apart.  :func:`segment` has no such threshold.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -854,27 +855,28 @@ def find_bounds(traj: pd.DataFrame, n_states: int, n_actions: int,
     method = config.get("method")
     if method not in ("splitmerge", "segment"):
         raise InputError(f"sections config: unknown method {method!r}")
-    road = tuple(float(v) for v in config.get("road", ROAD))
-    atom = float(config.get("atom", ATOM))
-    kw: dict[str, Any] = dict(method=method, atom=atom, road=road,
-                              seed=int(config.get("seed", 0)), epsilon=EPSILON, delta=DELTA,
-                              min_length_ft=MIN_LENGTH_FT, min_support=None, max_sections=8,
-                              criterion="heldout", n_folds=5, alpha=0.5, unseen="drop",
-                              into="closest", max_rounds=50, segment_min_length_ft=0.0)
+    # what the file does not record takes sections_run's defaults
+    wanted = inspect.signature(_find_sections).parameters
+    kw: dict[str, Any] = {k: p.default for k, p in inspect.signature(sections_run).parameters.items()
+                          if k in wanted}
+    kw.update(method=method, road=tuple(float(v) for v in config.get("road", kw["road"])),
+              atom=float(config.get("atom", kw["atom"])), seed=int(config.get("seed", kw["seed"])))
     if method == "splitmerge":
         adj = config.get("adjust") or {}
-        kw.update(epsilon=float(config.get("epsilon", EPSILON)),
-                  delta=float(config.get("delta", DELTA)),
-                  max_rounds=int(config.get("max_rounds", 50)),
-                  unseen=str(config.get("unseen", "drop")),
-                  min_length_ft=float(adj.get("min_length_ft", MIN_LENGTH_FT)),
-                  min_support=adj.get("min_support"), into=str(adj.get("into", "closest")))
+        kw.update(epsilon=float(config.get("epsilon", kw["epsilon"])),
+                  delta=float(config.get("delta", kw["delta"])),
+                  max_rounds=int(config.get("max_rounds", kw["max_rounds"])),
+                  unseen=str(config.get("unseen", kw["unseen"])),
+                  min_length_ft=float(adj.get("min_length_ft", kw["min_length_ft"])),
+                  min_support=adj.get("min_support"), into=str(adj.get("into", kw["into"])))
     else:
-        kw.update(criterion=str(config.get("criterion", "heldout")),
-                  max_sections=int(config.get("max_sections", 8)),
-                  n_folds=int(config.get("n_folds") or 5),
-                  alpha=float(config.get("alpha", 0.5)),
-                  segment_min_length_ft=float(config.get("min_length_ft") or 0.0))
+        kw.update(criterion=str(config.get("criterion", kw["criterion"])),
+                  max_sections=int(config.get("max_sections", kw["max_sections"])),
+                  n_folds=int(config.get("n_folds") or kw["n_folds"]),
+                  alpha=float(config.get("alpha", kw["alpha"])),
+                  segment_min_length_ft=float(config.get("min_length_ft")
+                                              or kw["segment_min_length_ft"]))
+    road, atom = kw["road"], kw["atom"]
     y = traj["y"].to_numpy(np.float64)
     try:
         counts = atom_counts(y, traj["state"].to_numpy(), traj["action"].to_numpy(),

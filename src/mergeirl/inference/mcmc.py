@@ -182,6 +182,18 @@ def whitening(N: np.ndarray, weight: np.ndarray, cfg: MCMCConfig) -> tuple[np.nd
     return mu, B
 
 
+def inverse_bellman_d(ell: Any, T: Any, K0: Any, gamma: float, xp: Any = np) -> Any:
+    """``D`` (M, S, A) of the inverse Bellman map for centred logits ``ell`` (module docstring):
+
+    ``D = ell + k0 - gamma T (L + k0)`` with ``L = max_a ell`` and ``k0 = K0 L``; its rows sum
+    to 0 and ``rho = 1/A + D/c``.  ``xp`` is the array module (numpy, or jax.numpy inside
+    the target).
+    """
+    L = ell.max(axis=2)
+    k0 = xp.einsum("st,mt->ms", K0, L)
+    return ell + k0[..., None] - gamma * xp.einsum("sat,mt->msa", T, L + k0)
+
+
 def _prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, cfg: MCMCConfig) -> dict[str, np.ndarray]:
     N = np.asarray(N, dtype=np.float64)
     if N.ndim != 3 or N.shape[1:] != (mdp.n_states, mdp.n_actions):
@@ -235,9 +247,7 @@ def _build_target(d: dict[str, np.ndarray], exact_jacobian: bool):  # type: igno
 
     def derived(params):  # type: ignore[no-untyped-def]
         ell = mu + jnp.einsum("msaj,msj->msa", B, params["z"])
-        L = ell.max(axis=2)
-        k0 = jnp.einsum("st,mt->ms", K0, L)
-        D = ell + k0[..., None] - gamma * jnp.einsum("sat,mt->msa", T, L + k0)
+        D = inverse_bellman_d(ell, T, K0, gamma, xp=jnp)
         Dmin = D.min(axis=(1, 2))
         c_min = -A * Dmin
         eu = jnp.exp(params["u"])
