@@ -2,7 +2,7 @@
 
     python benchmarks/bench_sections.py [--pairs 500000] [--seeds 10] [--sim-seeds 10]
 
-* ``timing``: atom counts, split-merge (+ adjust) and the optimal segmentation (held-out
+* ``timing``: atom counts, split-merge (+ adjust + the neighbour test) and the optimal segmentation (held-out
   and BIC) on about ``--pairs`` state-action pairs over the thesis's 154 x 7 state-action
   space (numba compile time reported apart).
 * ``hellinger_bias``: the mean Eq 3.1 distance of an n-draw empirical action distribution
@@ -12,7 +12,9 @@
   grow, for each unseen-state rule.
 * ``single_policy``: how often split-merge and segment split single-policy data, over
   ``--seeds`` seeds of a direct synthetic generator and ``--sim-seeds`` simulator runs.
-* ``simulated``: both methods on simulated data with bounds 0/440/840/1200 and 0/300/700/1200.
+* ``simulated``: both methods on simulated data with bounds 0/440/840/1200 and 0/300/700/1200
+  (split-merge with and without :func:`mergeirl.sections.merge_indistinct`).
+* ``neighbour_test_calibration``: p-values of fixed cuts on single-policy simulated data.
 """
 
 from __future__ import annotations
@@ -53,13 +55,15 @@ def timing(pairs: int) -> dict:
     folds, t_folds = _timed(sec.fold_counts, y, s, a, v, S, A)
     raw, t_sm = _timed(sec.split_merge, counts)
     adj, t_adj = _timed(sec.adjust, raw, counts)
+    (tested, _), t_test = _timed(sec.merge_indistinct, adj, y, s, a, v, S, A)
     seg_h, t_h = _timed(sec.segment, counts, folds=folds)
     seg_b, t_b = _timed(sec.segment, counts, criterion="bic")
     return {"pairs": int(len(df)), "pairs_on_road": int(counts.sum()), "vehicles": n_veh,
             "n_states": S, "n_actions": A, "compile_or_cache_load_s": compile_s,
             "atom_counts_s": t_counts, "fold_counts_s": t_folds,
             "split_merge_s": t_sm, "adjust_s": t_adj, "raw_clusters": len(raw),
-            "sections_after_adjust": len(adj),
+            "sections_after_adjust": len(adj), "merge_indistinct_s": t_test,
+            "sections_after_test": len(tested),
             "segment_heldout_s": t_h, "segment_heldout_k": seg_h.k,
             "segment_bic_s": t_b, "segment_bic_k": seg_b.k}
 
@@ -89,10 +93,12 @@ def noise_floor() -> list[dict]:
     return rows
 
 
-def _both(counts, folds, truth=None) -> dict:
+def _both(counts, folds, df, truth=None) -> dict:
     trace: list = []
     raw = sec.split_merge(counts, trace=trace)
-    adj = sec.adjust(raw, counts)
+    short = sec.adjust(raw, counts)
+    adj, p_next = sec.merge_indistinct(short, df["y"], df["state"], df["action"], df["vehicle"],
+                                       S, A)
     seg = sec.segment(counts, folds=folds)
     segb = sec.segment(counts, criterion="bic")
     inner = lambda b: [x[0] for x in b[1:]]  # noqa: E731
@@ -105,6 +111,8 @@ def _both(counts, folds, truth=None) -> dict:
             "splitmerge_raw": len(raw), "splitmerge_stop": trace[-1]["stop"],
             "splitmerge_rounds": len(trace),
             "splitmerge_inner": inner(sec.atoms_to_ft(adj)),
+            "splitmerge_p_next": [round(x, 3) for x in p_next],
+            "splitmerge_inner_without_test": inner(sec.atoms_to_ft(short)),
             "splitmerge_whole_road_spread": round(sec.cluster_spreads(counts, [(0, 480)])[0], 3),
             "segment_heldout_inner": inner(seg.bounds),
             "segment_bic_inner": inner(segb.bounds)}
@@ -115,7 +123,7 @@ def _sim(seed: int, bounds, single: bool):
 
     df = simulate(seed=seed, n_vehicles=1500, sections=bounds, single_policy=single).car_a
     y, s, a, v = (df[c].to_numpy() for c in ("y", "state", "action", "vehicle"))
-    return sec.atom_counts(y, s, a, S, A), sec.fold_counts(y, s, a, v, S, A, seed=seed)
+    return sec.atom_counts(y, s, a, S, A), sec.fold_counts(y, s, a, v, S, A, seed=seed), df
 
 
 def single_policy(seeds: int, sim_seeds: int) -> dict:
@@ -123,7 +131,7 @@ def single_policy(seeds: int, sim_seeds: int) -> dict:
     for seed in range(seeds):
         df = synth(100 + seed, n_vehicles=1500, n_states=S, single=True)
         y, s, a, v = (df[c].to_numpy() for c in ("y", "state", "action", "vehicle"))
-        direct.append(_both(sec.atom_counts(y, s, a, S, A), sec.fold_counts(y, s, a, v, S, A)))
+        direct.append(_both(sec.atom_counts(y, s, a, S, A), sec.fold_counts(y, s, a, v, S, A), df))
     sim = [_both(*_sim(seed, (0.0, 440.0, 840.0, 1200.0), True)) for seed in range(sim_seeds)]
 
     def rate(rows, key):
@@ -131,11 +139,27 @@ def single_policy(seeds: int, sim_seeds: int) -> dict:
 
     return {"direct_generator": {"runs": direct,
                                  "splitmerge_splits": rate(direct, "splitmerge_inner"),
+                                 "splitmerge_without_test_splits": rate(direct, "splitmerge_inner_without_test"),
                                  "segment_heldout_splits": rate(direct, "segment_heldout_inner"),
                                  "segment_bic_splits": rate(direct, "segment_bic_inner")},
             "simulator": {"runs": sim, "splitmerge_splits": rate(sim, "splitmerge_inner"),
+                          "splitmerge_without_test_splits": rate(sim, "splitmerge_inner_without_test"),
                           "segment_heldout_splits": rate(sim, "segment_heldout_inner"),
                           "segment_bic_splits": rate(sim, "segment_bic_inner")}}
+
+
+def neighbour_test_calibration() -> dict:
+    """p-values of fixed cuts (chosen before looking) on single-policy simulated data."""
+    from mergeirl.simulate import simulate
+
+    cuts = [(0, 40, 160), (120, 148, 176), (200, 228, 280), (280, 300, 336), (300, 330, 400),
+            (100, 200, 300), (40, 80, 120), (350, 380, 420)]
+    out = {}
+    for seed in range(2):
+        df = simulate(seed=seed, n_vehicles=1500, single_policy=True).car_a
+        args = (df["y"], df["state"], df["action"], df["vehicle"], S, A)
+        out[str(seed)] = [round(sec.neighbour_test(*args, *c, seed=1)[1], 3) for c in cuts]
+    return {"cuts_ft": [[x * sec.ATOM for x in c] for c in cuts], "p_by_seed": out}
 
 
 def _hits(inner, truth) -> bool:
@@ -149,6 +173,7 @@ def simulated(sim_seeds: int) -> dict:
         truth = list(bounds[1:-1])
         out["/".join(f"{b:g}" for b in bounds)] = {
             "splitmerge_exact_within_25ft": f"{sum(_hits(r['splitmerge_inner'], truth) for r in runs)}/{len(runs)}",
+            "splitmerge_without_test_exact_within_25ft": f"{sum(_hits(r['splitmerge_inner_without_test'], truth) for r in runs)}/{len(runs)}",
             "splitmerge_every_true_bound_found": f"{sum(all(any(abs(a - b) <= 25 for a in r['splitmerge_inner']) for b in truth) for r in runs)}/{len(runs)}",
             "segment_heldout_exact_within_25ft": f"{sum(_hits(r['segment_heldout_inner'], truth) for r in runs)}/{len(runs)}",
             "segment_bic_exact_within_25ft": f"{sum(_hits(r['segment_bic_inner'], truth) for r in runs)}/{len(runs)}",
@@ -164,7 +189,8 @@ def main() -> None:
     args = p.parse_args()
     out = {"timing": timing(args.pairs), "hellinger_bias": hellinger_bias(),
            "noise_floor": noise_floor(), "single_policy": single_policy(args.seeds, args.sim_seeds),
-           "simulated": simulated(args.sim_seeds)}
+           "simulated": simulated(args.sim_seeds),
+           "neighbour_test_calibration": neighbour_test_calibration()}
     print(json.dumps(out, indent=1))
 
 

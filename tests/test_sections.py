@@ -27,6 +27,8 @@ from mergeirl.sections import (
     fold_counts,
     hellinger,
     loglik,
+    merge_indistinct,
+    neighbour_test,
     random_folds,
     road_profile,
     section_distance,
@@ -217,6 +219,48 @@ def test_adjust_rule_holds_and_only_removes_cuts():
         for lo, hi in adj:
             assert (hi - lo) * 2.5 >= 50 and c[lo:hi].sum() >= 300
 
+
+
+def _cut(df, lo_ft, mid_ft, hi_ft, **kw):
+    ss = (40, 7)
+    return neighbour_test(df["y"], df["state"], df["action"], df["vehicle"], *ss,
+                          round(lo_ft / 2.5), round(mid_ft / 2.5), round(hi_ft / 2.5), **kw)
+
+
+def test_neighbour_test_tells_policies_apart_and_not_one_policy():
+    df = synth(21, (0.0, 440.0, 840.0, 1200.0), n_vehicles=400)
+    d_true, p_true = _cut(df, 200.0, 440.0, 700.0, n_draws=99)
+    d_false, p_false = _cut(df, 460.0, 640.0, 820.0, n_draws=99)  # inside one section
+    assert p_true == 0.01 and d_true > d_false  # no null draw reaches the true bound's distance
+    assert p_false > 0.05
+    # seeded by (seed, lo, mid, hi): the same call gives the same p, another seed other draws
+    assert _cut(df, 460.0, 640.0, 820.0, n_draws=99) == (d_false, p_false)
+    assert _cut(df, 460.0, 640.0, 820.0, n_draws=99, seed=3)[0] == d_false
+    # vehicles are the units: copying every frame of every vehicle ten times (ten frames per
+    # draw, as a driver holding an action) leaves the vehicle null's p-value about the same,
+    # while the distance is the same by construction
+    many = df.loc[df.index.repeat(10)]
+    d_many, p_many = _cut(many, 460.0, 640.0, 820.0, n_draws=99)
+    assert d_many == pytest.approx(d_false) and p_many > 0.05
+
+
+def test_merge_indistinct_removes_a_cut_inside_one_policy_and_keeps_true_bounds():
+    df = synth(22, (0.0, 300.0, 700.0, 1200.0), n_vehicles=400)
+    args = (df["y"], df["state"], df["action"], df["vehicle"], 40, 7)
+    cuts = [(0, 120), (120, 200), (200, 280), (280, 400), (400, 480)]  # 500 and 1000 ft: false
+    out, p = merge_indistinct(cuts, *args, n_draws=99)
+    assert out == [(0, 120), (120, 280), (280, 480)]
+    assert len(p) == 2 and all(v <= 0.05 for v in p)
+    assert merge_indistinct(cuts, *args, level=0.0) == (cuts, [pytest.approx(float("nan"), nan_ok=True)] * 4)
+    # merges go largest p-value first whatever the level, so a higher level stops earlier in
+    # the same sequence: it keeps every cut a lower level keeps, and only removes cuts
+    out_high, _ = merge_indistinct(cuts, *args, level=0.5, n_draws=99)
+    assert {lo for lo, _ in out} <= {lo for lo, _ in out_high} <= {lo for lo, _ in cuts}
+    check_tiling(out_high, N_ATOMS)
+    with pytest.raises(InputError, match="level"):
+        merge_indistinct(cuts, *args, level=1.0)
+    with pytest.raises(InputError, match="n_draws"):
+        merge_indistinct(cuts, *args, n_draws=0)
 
 # --------------------------------------------------------------------------------------------
 # optimal segmentation
@@ -413,6 +457,12 @@ def test_sections_run_writes_sections_json(tmp_path, method):
     else:
         assert "rule" in data["config"]["adjust"] and data["scores"]["rounds"]
         assert len(data["scores"]["spread"]) == len(data["bounds"])
+        test = data["config"]["adjust"]["test"]
+        assert (test["level"], test["n_draws"], test["seed"]) == (0.05, 200, 0)
+        assert len(data["scores"]["p_next"]) == len(data["bounds"]) - 1
+        assert all(p <= 0.05 for p in data["scores"]["p_next"])
+        before = {b[0] for b in data["scores"]["bounds_before_test"]}
+        assert {b[0] for b in data["bounds"]} <= before
     assert res["bounds"] == data["bounds"]
 
 
@@ -442,7 +492,10 @@ def test_find_bounds_repeats_a_recorded_run(tmp_path, method, options):
         assert np.array_equal(sub, np.asarray(seg.bounds))
     else:
         raw = split_merge(counts, epsilon=0.25, delta=0.3)
-        assert np.array_equal(sub, np.asarray(atoms_to_ft(adjust(raw, counts, min_length_ft=80.0))))
+        short = adjust(raw, counts, min_length_ft=80.0)
+        tested, _ = merge_indistinct(short, part["y"], part["state"], part["action"],
+                                     part["vehicle"], ss.n_states, ss.n_actions, seed=0)
+        assert np.array_equal(sub, np.asarray(atoms_to_ft(tested)))
     with pytest.raises(InputError, match="unknown method"):
         find_bounds(df, ss.n_states, ss.n_actions, {"method": "kmeans"})
 
@@ -488,14 +541,20 @@ def simulated():
     simulate = pytest.importorskip("mergeirl.simulate").simulate
     cache = {}
 
+    def frames(sections=(0.0, 440.0, 840.0, 1200.0), single_policy=False, seed=0):
+        key = ("frames", tuple(sections), single_policy, seed)
+        if key not in cache:
+            cache[key] = simulate(seed=seed, n_vehicles=1500, sections=sections,
+                                  single_policy=single_policy).car_a
+        return cache[key]
+
     def get(sections=(0.0, 440.0, 840.0, 1200.0), single_policy=False, seed=0):
         key = (tuple(sections), single_policy, seed)
         if key not in cache:
-            df = simulate(seed=seed, n_vehicles=1500, sections=sections,
-                          single_policy=single_policy).car_a
-            cache[key] = _sim_counts(df, seed)
+            cache[key] = _sim_counts(frames(sections, single_policy, seed), seed)
         return cache[key]
 
+    get.frames = frames
     return get
 
 
@@ -534,15 +593,17 @@ def test_both_methods_keep_simulated_single_policy_whole(simulated):
 @pytest.mark.slow
 @pytest.mark.parametrize("bounds", SIM_BOUNDS)
 def test_split_merge_on_simulated_data(simulated, bounds):
-    """What is true (benchmarks/bench_sections.py, 10 seeds): split-merge finds every true
-    bound within 25 ft, but gives exactly three sections in only about 4 seeds of 10 -- the
-    merge task's noise spread (0.32-0.33) sits just above delta, so it breaks into pieces
-    longer than the adjustment rule removes."""
-    exact = 0
+    """The thesis's rule with the stated adjustment (minimum length and support, then merging
+    neighbours the vehicle test cannot tell apart) gives three sections with both inner
+    bounds within 25 ft.  Without the test it does so in about 4 seeds of 10: the merge task's
+    noise spread (0.32-0.33) sits just above delta, so split-merge leaves extra cuts inside
+    it (benchmarks/bench_sections.py, 10 seeds per bound set: 19 of 20 with the test)."""
+    ss = thesis()
     for seed in SIM_SEEDS:
         c, _ = simulated(bounds, seed=seed)
-        inner = inner_bounds(atoms_to_ft(adjust(split_merge(c), c)))
-        for b in bounds[1:-1]:
-            assert min(abs(x - b) for x in inner) <= 25.0, (seed, inner)
-        exact += len(inner) == 2 and all(abs(x - b) <= 25.0 for x, b in zip(inner, bounds[1:-1], strict=True))
-    assert 1 <= exact
+        df = simulated.frames(bounds, seed=seed)
+        short = adjust(split_merge(c), c)
+        tested, p = merge_indistinct(short, df["y"], df["state"], df["action"], df["vehicle"],
+                                     ss.n_states, ss.n_actions, seed=seed)
+        assert_near(atoms_to_ft(tested), bounds[1:-1])
+        assert all(v <= 0.05 for v in p)

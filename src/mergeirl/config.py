@@ -53,6 +53,8 @@ DEFAULTS: dict[str, Any] = {
         "delta": 0.32,
         "min_length_ft": 50.0,
         "min_support": "auto",
+        "test_level": 0.05,
+        "n_draws": 200,
         "into": "closest",
         "unseen": "drop",
         "max_rounds": 50,

@@ -7,8 +7,10 @@ Two methods group the atoms into contiguous task sections:
 * :func:`split_merge` -- the thesis's split-and-merge clustering (Sec. 3.1) with the
   distance of Eq 3.1 averaged over states, split threshold ``epsilon = 0.2`` and merge
   threshold ``delta = 0.32``, exactly as DESIGN.md "Sections" states; its raw clusters are
-  the analogue of Table 3.1 and :func:`adjust` turns them into the analogue of Table 3.2 by
-  a stated rule (minimum length, minimum support) instead of the thesis's hand edit.
+  the analogue of Table 3.1, and a stated rule turns them into the analogue of Table 3.2
+  instead of the thesis's hand edit: :func:`adjust` (minimum length, minimum support), then
+  :func:`merge_indistinct` (merge neighbours that a vehicle-resampling test,
+  :func:`neighbour_test`, cannot tell apart).
 * :func:`segment` -- a method with no hand-set threshold: the optimal segmentation of the
   atoms by dynamic programming, maximising the multinomial log-likelihood of the action
   given the state in each section, for every number of sections K = 1..max_sections, with
@@ -47,8 +49,12 @@ bound is above it.  On the simulator (10 seeds for each of two bound sets) the p
 post-merge tasks sit at 0.29-0.32 and the merge task at 0.32-0.33, around delta: the
 merge task stayed whole (three sections, bounds within 25 ft) in 8 of the 9 runs where its
 spread was at most 0.324 and in none of the 11 where it was larger, breaking into pieces
-longer than the adjustment rule removes; every true bound was found in all 20 runs, since
-unions across a bound have spreads of 0.38 and more (whole road 0.44-0.46).  It is the
+longer than the length and support rule removes; every true bound was found in all 20 runs,
+since unions across a bound have spreads of 0.38 and more (whole road 0.44-0.46).  The
+pieces differ from each other no more than random halves of the same vehicles do
+(Eq 3.1 distance 0.15-0.21, null 95% points 0.16-0.22, p 0.09-0.9), while the true bounds
+are at 0.37-0.55 with no null draw that far; :func:`merge_indistinct` removes the pieces'
+cuts and leaves three sections in 19 of the 20 runs.  It is the
 noise that lifts those unions over delta: without noise, two sections whose policies are
 at Eq 3.1 distance d give a union spread of about d / 2, and the simulator's neighbouring
 policies are only 0.23 and 0.37 apart.  :func:`segment` has no such threshold.
@@ -73,6 +79,8 @@ ATOM = 2.5  # ft, thesis Sec. 3.1
 EPSILON = 0.2  # split threshold, thesis Sec. 3.1
 DELTA = 0.32  # merge threshold, thesis Sec. 3.1
 MIN_LENGTH_FT = 50.0
+TEST_LEVEL = 0.05  # merge_indistinct: neighbours with a larger p-value are merged
+N_DRAWS = 200  # merge_indistinct: null draws per test
 UNSEEN_RULES = ("zero", "drop", "pairs")
 CRITERIA = ("heldout", "bic")
 METHODS = ("splitmerge", "segment")
@@ -83,6 +91,11 @@ ADJUST_RULE = (
     "shorter, then the leftmost) and merge it into a neighbour: the only neighbour at either "
     "end of the road, otherwise the neighbour at the smaller Eq 3.1 distance (into='closest') "
     "or always the previous one (into='previous', which turns Table 3.1 into Table 3.2)")
+
+TEST_RULE = (
+    "then, while some pair of neighbouring sections has a p-value above level (test: Eq 3.1 "
+    "distance against random splits of the same vehicles, n_draws draws), merge the pair with "
+    "the largest p-value; level 0 switches this off")
 
 
 # --------------------------------------------------------------------------------------------
@@ -102,6 +115,18 @@ def n_atoms_of(road: tuple[float, float] = ROAD, atom: float = ATOM) -> int:
     return int(round(n))
 
 
+def atom_index(y: Any, *, road: tuple[float, float] = ROAD, atom: float = ATOM) -> np.ndarray:
+    """The atom of each position (int64): ``i`` for ``[road[0] + i atom, road[0] + (i+1) atom)``,
+    -1 for a position off the road or NaN."""
+    n = n_atoms_of(road, atom)
+    y = np.asarray(y, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = (y >= road[0]) & (y < road[1])
+    i = np.full(y.shape, -1, dtype=np.int64)
+    i[keep] = np.minimum(((y[keep] - road[0]) // atom).astype(np.int64), n - 1)
+    return i
+
+
 def atom_counts(y: Any, state: Any, action: Any, n_states: int, n_actions: int, *,
                 road: tuple[float, float] = ROAD, atom: float = ATOM) -> np.ndarray:
     """Per-atom state-action counts ``counts[atom, s, a]`` (int64), thesis Sec. 3.1.
@@ -119,10 +144,9 @@ def atom_counts(y: Any, state: Any, action: Any, n_states: int, n_actions: int, 
         raise ValueError(f"atom_counts: states must lie in 0..{n_states - 1}")
     if a.size and (a.min() < 0 or a.max() >= n_actions):
         raise ValueError(f"atom_counts: actions must lie in 0..{n_actions - 1}")
-    with np.errstate(invalid="ignore"):
-        keep = (y >= road[0]) & (y < road[1])
-    i = np.minimum(((y[keep] - road[0]) // atom).astype(np.int64), n - 1)
-    flat = (i * n_states + s[keep]) * n_actions + a[keep]
+    i = atom_index(y, road=road, atom=atom)
+    keep = i >= 0
+    flat = (i[keep] * n_states + s[keep]) * n_actions + a[keep]
     c = np.bincount(flat, minlength=n * n_states * n_actions)
     return c.reshape(n, n_states, n_actions).astype(np.int64)
 
@@ -405,6 +429,105 @@ def adjust(clusters: Sequence[tuple[int, int]], counts: np.ndarray, *,
         a, b = min(i, j), max(i, j)
         cl[a:b + 1] = [(cl[a][0], cl[b][1])]
     return [(int(lo), int(hi)) for lo, hi in cl]
+
+
+def neighbour_test(y: Any, state: Any, action: Any, vehicle: Any, n_states: int,
+                   n_actions: int, lo: int, mid: int, hi: int, *, n_draws: int = N_DRAWS,
+                   seed: int = 0, road: tuple[float, float] = ROAD, atom: float = ATOM,
+                   unseen: str = "drop") -> tuple[float, float]:
+    """Are sections ``[lo, mid)`` and ``[mid, hi)`` (atoms) told apart by their drivers?
+
+    Test statistic: their Eq 3.1 distance (:func:`section_distance`).  Null hypothesis:
+    splitting the road at ``mid`` separates the actions no more than splitting the same
+    vehicles at random.  Vehicles are the units: a driver may hold an action over many 0.1 s
+    frames, so a frame-level (multinomial) null is far too narrow for real data.  Each of
+    ``n_draws`` null draws deals every vehicle seen in ``[lo, hi)`` to pseudo-section a with
+    probability ``q`` = a's share of the pairs (to b otherwise), with all of its frames there,
+    and takes the distance between the two pseudo-sections.  Returns ``(distance, p)`` with
+    the permutation p-value ``p = (1 + #{null >= distance}) / (n_draws + 1)``.  The draws are
+    seeded by ``(seed, lo, mid, hi)``, so a pair's p-value does not depend on which other
+    pairs were tested first.
+
+    What it is worth (``benchmarks/bench_sections.py``, ``neighbour_test_calibration``): on
+    single-policy simulated data the p-values of 16 fixed, arbitrary cuts were above 0.25 in
+    13 and 0.005, 0.05 and 0.065 in the others (the first two at 100 ft, near the road's
+    entry, where the simulator's cars start).  A state-stratified
+    permutation of frames (exact for a policy that draws an action every frame) was tried
+    and rejected: on the same data it called 3 of those 16 cuts significant at 5%, as small
+    departures from a memoryless policy are always significant with half a million frames.
+    The p-value is *not* corrected for the cut having been chosen where the data differ most
+    (as split-merge's are), which makes it too small: on the tests' direct generator
+    single-policy data keep 2-8 such cuts at p <= 0.05.
+    """
+    _check_unseen(unseen)
+    at = atom_index(y, road=road, atom=atom)
+    m = (at >= lo) & (at < hi)
+    sa = (np.asarray(state)[m].astype(np.int64) * n_actions + np.asarray(action)[m])
+    side_b = at[m] >= mid
+    veh = np.unique(np.asarray(vehicle)[m], return_inverse=True)[1].ravel()
+    size = n_states * n_actions
+    shape = (n_states, n_actions)
+    ca = np.bincount(sa[~side_b], minlength=size).reshape(shape)
+    cb = np.bincount(sa[side_b], minlength=size).reshape(shape)
+    d = section_distance(ca, cb, unseen=unseen)
+    if math.isnan(d) or len(veh) == 0:
+        return d, 1.0
+    q = ca.sum() / (ca.sum() + cb.sum())
+    rng = np.random.default_rng([seed, lo, mid, hi])
+    n_veh = int(veh.max()) + 1
+    exceed = 0
+    for _ in range(n_draws):
+        g = (rng.random(n_veh) < q)[veh]
+        xa = np.bincount(sa[g], minlength=size).reshape(shape)
+        xb = np.bincount(sa[~g], minlength=size).reshape(shape)
+        dn = section_distance(xa, xb, unseen=unseen)
+        exceed += bool(math.isnan(dn) or dn >= d)
+    return d, (1 + exceed) / (n_draws + 1)
+
+
+def merge_indistinct(clusters: Sequence[tuple[int, int]], y: Any, state: Any, action: Any,
+                     vehicle: Any, n_states: int, n_actions: int, *, level: float = TEST_LEVEL,
+                     n_draws: int = N_DRAWS, seed: int = 0, road: tuple[float, float] = ROAD,
+                     atom: float = ATOM, unseen: str = "drop"
+                     ) -> tuple[list[tuple[int, int]], list[float]]:
+    """Merge neighbouring sections that the data cannot tell apart (the last adjustment step).
+
+    While some pair of neighbours has a :func:`neighbour_test` p-value above ``level``,
+    merge the pair with the largest p-value (ties: the smaller distance, then the leftmost)
+    and test the new section against its neighbours.  ``level=0`` switches the step off.
+    Returns the sections and, for each remaining inner bound, its p-value (NaN when the
+    step is off).  Why: a 2.5 ft atom holds a few frames per state, so a section with one
+    policy has a noise spread near delta = 0.32 and split-merge can leave a cut inside it;
+    such a cut separates sections whose distance is no larger than vehicle-to-vehicle noise.
+    """
+    cl = [tuple(map(int, x)) for x in clusters]
+    if not 0.0 <= level < 1.0:
+        raise InputError(f"level: must be in [0, 1), got {level}")
+    if n_draws < 1:
+        raise InputError(f"n_draws: must be at least 1, got {n_draws}")
+    if level == 0.0:
+        return [(lo, hi) for lo, hi in cl], [math.nan] * (len(cl) - 1)
+    cache: dict[tuple[int, int, int], tuple[float, float]] = {}
+
+    def test(i: int) -> tuple[float, float]:
+        key = (cl[i][0], cl[i][1], cl[i + 1][1])
+        if key not in cache:
+            cache[key] = neighbour_test(y, state, action, vehicle, n_states, n_actions, *key,
+                                        n_draws=n_draws, seed=seed, road=road, atom=atom,
+                                        unseen=unseen)
+        return cache[key]
+
+    while len(cl) > 1:
+        res = [test(i) for i in range(len(cl) - 1)]
+        i = max(range(len(res)), key=lambda k: (res[k][1], -_nan_to(res[k][0], -1.0), -k))
+        if res[i][1] <= level:
+            break
+        cl[i:i + 2] = [(cl[i][0], cl[i + 1][1])]
+    return [(lo, hi) for lo, hi in cl], [test(i)[1] for i in range(len(cl) - 1)]
+
+
+def _nan_to(x: float, v: float) -> float:
+    return v if math.isnan(x) else x
 
 
 # --------------------------------------------------------------------------------------------
@@ -755,7 +878,8 @@ def road_profile(y: Any, vel: Any, accel: Any, *, road: tuple[float, float] = RO
 def _check_options(method: str, epsilon: float, delta: float, max_sections: int,
                    criterion: str, n_folds: int, alpha: float, min_length_ft: float,
                    min_support: int | None, unseen: str, into: str, bin_ft: float,
-                   segment_min_length_ft: float) -> None:
+                   segment_min_length_ft: float, test_level: float = TEST_LEVEL,
+                   n_draws: int = N_DRAWS) -> None:
     if method not in METHODS:
         raise InputError(f"--method: must be one of {list(METHODS)}, got {method!r}")
     for name, v in (("--epsilon", epsilon), ("--delta", delta), ("alpha", alpha),
@@ -768,6 +892,10 @@ def _check_options(method: str, epsilon: float, delta: float, max_sections: int,
             raise InputError(f"{name}: must be a non-negative number, got {v}")
     if min_support is not None and min_support < 0:
         raise InputError(f"--min-support: must be non-negative, got {min_support}")
+    if not (math.isfinite(test_level) and 0.0 <= test_level < 1.0):
+        raise InputError(f"--test-level: must be in [0, 1), got {test_level}")
+    if n_draws < 1:
+        raise InputError(f"--draws: must be at least 1, got {n_draws}")
     if max_sections < 1:
         raise InputError(f"--max-sections: must be at least 1, got {max_sections}")
     if criterion not in CRITERIA:
@@ -787,6 +915,7 @@ def _support(counts: np.ndarray, clusters: Sequence[tuple[int, int]]) -> list[in
 def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float = EPSILON,
                  delta: float = DELTA, atom: float = ATOM, road: tuple[float, float] = ROAD,
                  min_length_ft: float = MIN_LENGTH_FT, min_support: int | None = None,
+                 test_level: float = TEST_LEVEL, n_draws: int = N_DRAWS,
                  max_sections: int = 8, criterion: str = "heldout", n_folds: int = 5,
                  alpha: float = 0.5, unseen: str = "drop", into: str = "closest",
                  max_rounds: int = 50, segment_min_length_ft: float = 0.0,
@@ -795,7 +924,8 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     """Find the task sections of a run folder and write ``sections.json`` (atomically).
 
     Reads ``trajectories.parquet`` (y, state, action, vehicle, vel, accel) and the state
-    space of ``mdp.json``.  ``method="splitmerge"``: :func:`split_merge` then :func:`adjust`
+    space of ``mdp.json``.  ``method="splitmerge"``: :func:`split_merge`, then :func:`adjust`
+    and :func:`merge_indistinct` at ``test_level`` (0: off) with ``n_draws`` null draws
     (``raw_bounds`` = Table 3.1 analogue, ``bounds`` = Table 3.2 analogue).
     ``method="segment"``: :func:`segment` with folds of whole vehicles (seeded); ``bounds``
     = ``raw_bounds`` = the best K, and ``bounds_by_k`` holds the best bounds for every K;
@@ -811,7 +941,8 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     from mergeirl.runfolder import SECTIONS_JSON, TRAJECTORIES, load_mdp, load_trajectories
 
     _check_options(method, epsilon, delta, max_sections, criterion, n_folds, alpha,
-                   min_length_ft, min_support, unseen, into, bin_ft, segment_min_length_ft)
+                   min_length_ft, min_support, unseen, into, bin_ft, segment_min_length_ft,
+                   test_level, n_draws)
     n_atoms_of(road, atom)
     run = Path(run)
     traj = load_trajectories(run)
@@ -827,7 +958,8 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     with tqdm(total=2, desc="sections", unit="step", disable=not progress) as bar:
         out, config = _find_sections(counts, traj, method=method, epsilon=epsilon, delta=delta,
                                      atom=atom, road=road, min_length_ft=min_length_ft,
-                                     min_support=min_support, max_sections=max_sections,
+                                     min_support=min_support, test_level=test_level,
+                                     n_draws=n_draws, max_sections=max_sections,
                                      criterion=criterion, n_folds=n_folds, alpha=alpha,
                                      unseen=unseen, into=into, max_rounds=max_rounds,
                                      segment_min_length_ft=segment_min_length_ft, seed=seed)
@@ -869,6 +1001,9 @@ def find_bounds(traj: pd.DataFrame, n_states: int, n_actions: int,
                   unseen=str(config.get("unseen", kw["unseen"])),
                   min_length_ft=float(adj.get("min_length_ft", kw["min_length_ft"])),
                   min_support=adj.get("min_support"), into=str(adj.get("into", kw["into"])))
+        test = adj.get("test") or {}  # files written before the test existed: no test
+        kw.update(test_level=float(test.get("level", 0.0)),
+                  n_draws=int(test.get("n_draws", kw["n_draws"])))
     else:
         kw.update(criterion=str(config.get("criterion", kw["criterion"])),
                   max_sections=int(config.get("max_sections", kw["max_sections"])),
@@ -889,7 +1024,8 @@ def find_bounds(traj: pd.DataFrame, n_states: int, n_actions: int,
 
 def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsilon: float,
                    delta: float, atom: float, road: tuple[float, float], min_length_ft: float,
-                   min_support: int | None, max_sections: int, criterion: str, n_folds: int,
+                   min_support: int | None, test_level: float, n_draws: int,
+                   max_sections: int, criterion: str, n_folds: int,
                    alpha: float, unseen: str, into: str, max_rounds: int,
                    segment_min_length_ft: float, seed: int
                    ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -909,8 +1045,11 @@ def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsil
         trace: list[dict[str, Any]] = []
         raw = split_merge(counts, epsilon=epsilon, delta=delta, max_rounds=max_rounds,
                           unseen=unseen, trace=trace)
-        adj = adjust(raw, counts, min_length_ft=min_length_ft, min_support=ms, atom=atom,
-                     into=into, unseen=unseen)
+        short = adjust(raw, counts, min_length_ft=min_length_ft, min_support=ms, atom=atom,
+                       into=into, unseen=unseen)
+        adj, p_next = merge_indistinct(short, y, state, action, traj["vehicle"].to_numpy(), S, A,
+                                       level=test_level, n_draws=n_draws, seed=seed, road=road,
+                                       atom=atom, unseen=unseen)
         rounds = [{"round": t["round"], "n_after_split": t["n_after_split"],
                    "cuts_after_split": [road[0] + i * atom for i in t["cuts_after_split"]],
                    "cuts_after_merge": [road[0] + i * atom for i in t["cuts_after_merge"]],
@@ -921,10 +1060,14 @@ def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsil
                    scores={"spread": cluster_spreads(counts, adj, unseen=unseen),
                            "raw_spread": cluster_spreads(counts, raw, unseen=unseen),
                            "distance_to_next": neighbour_distances(counts, adj, unseen=unseen),
+                           "p_next": [None if math.isnan(v) else v for v in p_next],
+                           "bounds_before_test": atoms_to_ft(short, road=road, atom=atom),
                            "stop": trace[-1]["stop"], "rounds": rounds})
         config.update(epsilon=epsilon, delta=delta, max_rounds=max_rounds, unseen=unseen,
                       adjust={"rule": ADJUST_RULE, "min_length_ft": min_length_ft,
-                              "min_support": ms, "into": into})
+                              "min_support": ms, "into": into,
+                              "test": {"rule": TEST_RULE, "level": test_level,
+                                       "n_draws": n_draws, "seed": seed}})
     else:
         folds = fold_counts(y, state, action, traj["vehicle"].to_numpy(), S, A,
                             n_folds=n_folds, seed=seed, road=road, atom=atom)

@@ -11,7 +11,7 @@ HELP = "find the task sections (split-merge or optimal segmentation) and write s
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from mergeirl.sections import DELTA, EPSILON, MIN_LENGTH_FT
+    from mergeirl.sections import DELTA, EPSILON, MIN_LENGTH_FT, N_DRAWS, TEST_LEVEL
 
     parser.add_argument("run", metavar="RUN", help="run folder (with trajectories.parquet, mdp.json)")
     parser.add_argument("--method", choices=("splitmerge", "segment"), default="splitmerge",
@@ -27,6 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-support", type=int, default=None, metavar="N",
                         help="split-merge adjustment: fewest state-action pairs "
                              "(default n_states * n_actions)")
+    parser.add_argument("--test-level", type=float, default=TEST_LEVEL, metavar="P",
+                        help="split-merge adjustment: merge neighbours whose vehicle-resampling "
+                             f"test p-value is above P (default {TEST_LEVEL}; 0: off)")
+    parser.add_argument("--draws", type=int, default=N_DRAWS, metavar="B",
+                        help=f"split-merge adjustment: null draws per test (default {N_DRAWS})")
     parser.add_argument("--max-sections", type=int, default=8, metavar="K",
                         help="segment: largest number of sections tried (default 8)")
     parser.add_argument("--segment-min-length", type=float, default=0.0, metavar="FT",
@@ -61,10 +66,17 @@ def format_result(res: dict[str, Any]) -> str:
         out.append(f"raw clusters (Table 3.1 analogue): {len(res['raw_bounds'])}")
         out += _table(res["raw_bounds"], res["raw_support"])
         adj = cfg["adjust"]
+        test = adj.get("test") or {}
+        tested = f"; neighbours merged at p > {test['level']:g}" if test.get("level") else ""
         out.append(f"sections after adjustment (Table 3.2 analogue; min length "
                    f"{adj['min_length_ft']:g} ft, min support {adj['min_support']}, into "
-                   f"{adj['into']}): {len(res['bounds'])}")
+                   f"{adj['into']}{tested}): {len(res['bounds'])}")
         out += _table(res["bounds"], res["support"])
+        p_next = res["scores"].get("p_next") or []
+        if tested and p_next:
+            out.append("  p-value of each inner bound: "
+                       + ", ".join(f"{b[0]:g} ft {p:.3f}" for b, p in zip(res["bounds"][1:], p_next,
+                                                                       strict=True)))
     else:
         cfg = res["config"]
         how = (f"held-out score, {cfg['n_folds']} vehicle folds" if cfg["criterion"] == "heldout"
@@ -88,7 +100,8 @@ def main(args: argparse.Namespace) -> int:
     run = require_run(args.run)
     res = sections_run(run, method=args.method, epsilon=args.epsilon, delta=args.delta,
                        unseen=args.unseen, min_length_ft=args.min_length,
-                       min_support=args.min_support, max_sections=args.max_sections,
+                       min_support=args.min_support, test_level=args.test_level,
+                       n_draws=args.draws, max_sections=args.max_sections,
                        criterion=args.criterion, n_folds=args.folds,
                        segment_min_length_ft=args.segment_min_length, seed=args.seed,
                        progress=not args.quiet)
