@@ -8,7 +8,10 @@ sampler's split R-hat / ESS over policy entries of states visited >= 100 times; 
 distance between the two seeds' posterior means; and the held-out model comparison on
 3-section and on single-policy data.
 
-    .venv/bin/python benchmarks/bench_mcmc.py [--quick] > mcmc.json
+    .venv/bin/python benchmarks/bench_mcmc.py [--quick] [--chart rewards|logits] > mcmc.json
+
+Defaults: the log-reward chart, 2 chains in 2 processes, 200 warm-up + 150 draws, tree
+depth 7 (the old policy-logit figures: ``--chart logits --max-tree-depth 5``).
 """
 
 from __future__ import annotations
@@ -54,12 +57,17 @@ def main() -> int:
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--draws", type=int, default=150)
+    ap.add_argument("--chart", choices=("rewards", "logits"), default="rewards",
+                    help="the NUTS chart (mergeirl.inference.mcmc.CHARTS)")
+    ap.add_argument("--max-tree-depth", type=int, default=7)
+    ap.add_argument("--workers", type=int, default=2, help="chains in parallel processes")
     args = ap.parse_args()
     from mergeirl.evaluate import empirical_policy
     from mergeirl.inference import lw, mcmc
 
     out: dict = {"command": " ".join(["benchmarks/bench_mcmc.py", *sys.argv[1:]])}
-    kw = dict(chains=args.chains, warmup=args.warmup, draws=args.draws, progress=False)
+    kw = dict(chains=args.chains, warmup=args.warmup, draws=args.draws, progress=False,
+              chart=args.chart, max_tree_depth=args.max_tree_depth, workers=args.workers)
     if args.quick:
         kw.update(warmup=60, draws=40)
     with tempfile.TemporaryDirectory() as d:
@@ -93,10 +101,12 @@ def main() -> int:
                          "hellinger_to_truth_policy": weighted_hellinger(r.policy, truth["policies"], N),
                          "hellinger_to_truth_policy_mean": weighted_hellinger(r.policy_mean, truth["policies"], N)}
         t0 = time.perf_counter()
-        out["model_comparison_three"] = mcmc.compare_sections(traj, mdp, progress=False)
+        out["model_comparison_three"] = mcmc.compare_sections(traj, mdp, progress=False,
+                                                              chart=args.chart)
         out["model_comparison_three"]["seconds"] = time.perf_counter() - t0
         traj1, mdp1, _, _, _ = prepare(tmp, "single", 0, True)
-        out["model_comparison_single"] = mcmc.compare_sections(traj1, mdp1, progress=False)
+        out["model_comparison_single"] = mcmc.compare_sections(traj1, mdp1, progress=False,
+                                                               chart=args.chart)
     print(json.dumps(out, indent=2, default=float))
     return 0
 

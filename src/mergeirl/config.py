@@ -7,7 +7,7 @@ Tables (each optional in a user's file; a missing key takes its default):
   discount 0.99.
 * ``[sections]`` -- split-and-merge clustering (Ch. 3): atoms of 2.5 ft, epsilon 0.2,
   delta 0.32.
-* ``[infer]`` -- the method (``mcmc``, NUTS in policy-logit coordinates, by default; ``lw`` the
+* ``[infer]`` -- the method (``mcmc``, NUTS over log-Gamma rewards, by default; ``lw`` the
   thesis's likelihood weighting) and the seed, with one sub-table per method,
   ``[infer.lw]`` (500,000 prior samples, likelihood divided by N_m: Figs 4.4-4.6) and
   ``[infer.mcmc]``.
@@ -76,6 +76,7 @@ DEFAULTS: dict[str, Any] = {
             "scheduler": "",
         },
         "mcmc": {
+            "chart": "rewards",
             "chains": 2,
             "warmup": 150,
             "draws": 100,
@@ -197,7 +198,8 @@ def _choices(cfg: dict[str, Any]) -> list[tuple[str, Any, tuple[str, ...]]]:
             ("sections.criterion", sec["criterion"], tuple(sections.CRITERIA)),
             ("sections.unseen", sec["unseen"], tuple(sections.UNSEEN_RULES)),
             ("sections.into", sec["into"], ("closest", "previous")),
-            ("infer.lw.proposal", cfg["infer"]["lw"]["proposal"], tuple(PROPOSALS))]
+            ("infer.lw.proposal", cfg["infer"]["lw"]["proposal"], tuple(PROPOSALS)),
+            ("infer.mcmc.chart", cfg["infer"]["mcmc"]["chart"], ("rewards", "logits"))]
 
 
 def _dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:

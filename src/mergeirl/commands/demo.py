@@ -13,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of the simulation and every stage (default 0)")
     parser.add_argument("--method", choices=("mcmc", "lw"), default=None,
-                        help="inference method (default mcmc: NUTS in policy-logit coordinates; see its R-hat)")
+                        help="inference method (default mcmc: NUTS over log-Gamma rewards; see its R-hat)")
     parser.add_argument("--vehicles", type=int, default=None, metavar="N",
                         help="simulated lane-6 vehicles (default: the simulator's)")
     parser.add_argument("--config", metavar="FILE", default=None, help="TOML config")

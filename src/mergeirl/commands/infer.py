@@ -1,9 +1,10 @@
 """``mergeirl infer RUN``: posterior rewards and policies per task (thesis Ch. 4).
 
 ``--method lw`` is the thesis's likelihood weighting (Figs 4.4-4.6), streamed and
-checkpointed (:func:`mergeirl.inference.lw.lw_run`); ``--method mcmc`` NUTS in policy-logit
-coordinates (:mod:`mergeirl.inference.mcmc`; accurate posterior means, but its chains do not
-converge by R-hat: see its docstring), the default when it is installed.
+checkpointed (:func:`mergeirl.inference.lw.lw_run`); ``--method mcmc`` NUTS over log-Gamma
+rewards (``--chart rewards``, :mod:`mergeirl.inference.logreward`) or policy logits
+(``--chart logits``, :mod:`mergeirl.inference.mcmc`); accurate posterior means, but the chains
+do not yet converge by R-hat (see the README), the default when it is installed.
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chains", type=_positive, default=None, help="mcmc: number of chains")
     parser.add_argument("--warmup", type=_positive, default=None, help="mcmc: warm-up steps")
     parser.add_argument("--draws", type=_positive, default=None, help="mcmc: draws per chain")
+    parser.add_argument("--chart", choices=("rewards", "logits"), default=None,
+                        help="mcmc: NUTS over log-Gamma rewards (default) or policy logits")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -113,7 +116,7 @@ def main(args: argparse.Namespace) -> int:
         else:
             from mergeirl.inference.mcmc import mcmc_run
 
-            extra = {k: getattr(args, k) for k in ("chains", "warmup", "draws")
+            extra = {k: getattr(args, k) for k in ("chains", "warmup", "draws", "chart")
                      if getattr(args, k) is not None}
             if args.divide is not None:
                 extra["divide"] = args.divide

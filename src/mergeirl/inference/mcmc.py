@@ -1,4 +1,8 @@
-"""NUTS in the coordinates the data identify (policy logits), beyond likelihood weighting.
+"""NUTS beyond likelihood weighting: the driver, diagnostics, and the policy-logit chart.
+
+:func:`fit` runs NUTS chains in one of two charts of the same posterior: log-Gamma rewards
+(``chart="rewards"``, the default; :mod:`mergeirl.inference.logreward`) or the policy-logit
+chart described here (``chart="logits"``), and computes the diagnostics of both alike.
 
 The thesis's model (Ch. 4; DESIGN.md "Model") puts a Dirichlet prior on each task's
 reward rows ``rho_m[s, :]`` and draws ``c_m``; the policy is ``softmax(c_m Q_m)``.  Many
@@ -72,6 +76,9 @@ from mergeirl.mdp import MDP
 
 # Policy entries are monitored (R-hat, ESS) at states visited at least this often (issue 5).
 MONITOR_MIN_VISITS = 100
+# The charts NUTS can run in: log-Gamma rewards (:mod:`mergeirl.inference.logreward`) or
+# policy logits through the inverse Bellman map (this module).
+CHARTS = ("rewards", "logits")
 # A run has converged when every monitored entry has split R-hat <= RHAT_OK and ESS >= ESS_OK.
 RHAT_OK = 1.05
 ESS_OK = 100.0
@@ -82,6 +89,7 @@ class MCMCConfig:
     """Sampler settings; the defaults are what the benchmark and the demo use."""
 
     chains: int = 2
+    chart: str = "rewards"
     warmup: int = 150
     draws: int = 100
     max_tree_depth: int = 5
@@ -94,6 +102,8 @@ class MCMCConfig:
     # on the demo data).  Off by default; the target then omits that factor (see README).
     exact_jacobian: bool = False
     init_jitter: float = 0.1
+    # chart "rewards": the start's c as a multiple of c_min of the smoothed empirical policy
+    init_c_factor: float = 0.1
     fisher_pseudo: float = 1.0
     fisher_ridge: float = 0.1
 
@@ -125,7 +135,8 @@ class MCMCResult:
         n = self.c_trace.shape[0] * self.c_trace.shape[1]
         return {
             "method": "mcmc",
-            "sampler": "nuts-policy-logits",
+            "sampler": "nuts-log-rewards" if self.config.chart == "rewards" else "nuts-policy-logits",
+            "chart": self.config.chart,
             "samples": int(n),
             "chains": int(self.config.chains),
             "warmup": int(self.config.warmup),
@@ -401,9 +412,12 @@ def convergence_warning(diagnostics: dict[str, Any]) -> str | None:
 
 
 def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 2,
-        warmup: int = 150, draws: int = 100, divide: bool = False, workers: int | None = None,
-        scheduler: str | None = None, progress: bool = True, **options: Any) -> MCMCResult:
-    """Sample the thesis's posterior with NUTS in policy-logit coordinates (see module doc).
+        chart: str = "rewards", warmup: int = 150, draws: int = 100, divide: bool = False,
+        workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+        **options: Any) -> MCMCResult:
+    """Sample the thesis's posterior with NUTS in log-Gamma reward coordinates
+    (``chart="rewards"``, :mod:`mergeirl.inference.logreward`) or in policy-logit
+    coordinates (``chart="logits"``, module doc); ``options`` are :class:`MCMCConfig` fields.
 
     ``N`` (M, S, A) are per-task state-action counts, ``n_traj`` (M,) the trajectory pieces
     per task (used only when ``divide``).  Chains are independent tasks for
@@ -412,11 +426,20 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
     """
     if chains < 1 or warmup < 1 or draws < 4:
         raise InputError(f"mcmc: need chains >= 1, warmup >= 1, draws >= 4 (got {chains}, {warmup}, {draws})")
-    cfg = MCMCConfig(chains=chains, warmup=warmup, draws=draws, divide=divide, **options)
+    cfg = MCMCConfig(chains=chains, chart=chart, warmup=warmup, draws=draws, divide=divide,
+                     **options)
+    if cfg.chart not in CHARTS:
+        raise InputError(f"mcmc: chart must be one of {list(CHARTS)}, got {cfg.chart!r}")
     t0 = time.perf_counter()
     data = _prepare(N, n_traj, mdp, cfg)
     mon = monitored_entries(data["N"])
-    job = functools.partial(run_chain, data=data, cfg=cfg, seed=seed, monitored=mon)
+    if cfg.chart == "rewards":
+        from mergeirl.inference import logreward
+
+        job = functools.partial(logreward.run_chain, data=data, cfg=cfg, seed=seed,
+                                monitored=mon, mdp=mdp)
+    else:
+        job = functools.partial(run_chain, data=data, cfg=cfg, seed=seed, monitored=mon)
     results = [r for _, r in _map_chains(job, chains, workers=workers, scheduler=scheduler,
                                          progress=progress)]
     seconds = time.perf_counter() - t0
@@ -510,8 +533,8 @@ def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
 # Run folder
 
 
-def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, warmup: int = 150,
-             draws: int = 100, divide: bool = False, workers: int | None = None,
+def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, chart: str = "rewards",
+             warmup: int = 150, draws: int = 100, divide: bool = False, workers: int | None = None,
              scheduler: str | None = None, progress: bool = True, compare: bool = True,
              compare_ks: tuple[int, ...] = (1, 2, 3, 4), compare_warmup: int = 60,
              compare_draws: int = 30, **options: Any) -> dict[str, Any]:
@@ -532,8 +555,9 @@ def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, warmup: int = 1
     N, n_traj = task_counts(traj, bounds, ss.n_states, ss.n_actions)
     if N.sum() == 0:
         raise InputError(f"{run}: no car-A frames inside the sections {bounds.tolist()}")
-    res = fit(N, n_traj, mdp, seed=seed, chains=chains, warmup=warmup, draws=draws,
-              divide=divide, workers=workers, scheduler=scheduler, progress=progress, **options)
+    res = fit(N, n_traj, mdp, seed=seed, chains=chains, chart=chart, warmup=warmup,
+              draws=draws, divide=divide, workers=workers, scheduler=scheduler,
+              progress=progress, **options)
     summary = res.summary()
     summary.update({"bounds": bounds.tolist(), "n_traj": n_traj.tolist(),
                     "frames_per_task": N.sum(axis=(1, 2)).astype(int).tolist()})
@@ -542,7 +566,8 @@ def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, warmup: int = 1
         mc = compare_sections(traj, mdp, ks=tuple(compare_ks), extra={len(bounds): bounds},
                               seed=seed, warmup=compare_warmup, draws=compare_draws,
                               divide=divide, progress=progress,
-                              exact_jacobian=res.config.exact_jacobian)
+                              exact_jacobian=res.config.exact_jacobian,
+                              chart=res.config.chart)
         mc["seconds"] = time.perf_counter() - t0
         summary["model_comparison"] = mc
     run = Path(run)
@@ -551,7 +576,8 @@ def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, warmup: int = 1
              bounds=bounds, policy_chains=res.policy_chains, c_trace=res.c_trace,
              beta_trace=res.beta_trace, alpha_mean=res.alpha_mean,
              policy_trace=res.policy_trace, monitored=res.monitored, counts=N)
-    summary["config"] = {"seed": seed, "chains": chains, "warmup": warmup, "draws": draws,
+    summary["config"] = {"seed": seed, "chains": chains, "chart": chart, "warmup": warmup,
+                         "draws": draws,
                          "divide": divide, **{k: v for k, v in options.items()}}
     write_json(run / rf.SUMMARY_JSON, summary)
     return summary

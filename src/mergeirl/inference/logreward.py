@@ -1,0 +1,257 @@
+"""The thesis's posterior in log-reward coordinates: a smooth chart for NUTS.
+
+Each Dirichlet reward row is written through its Gamma construction (Ch. 4; DESIGN.md
+"Model"): ``G[m, s, a] ~ Gamma(alpha[s], 1)`` independently and ``rho[m, s, :] = G / sum_a
+G``, so ``rho ~ Dirichlet(alpha[s] 1_A)`` exactly.  The sampled coordinates are
+
+* ``L = log G`` (tasks x states x actions), with prior density ``exp(alpha L - e^L) /
+  Gamma(alpha)`` -- smooth everywhere: a reward near the face ``rho = 0`` is a long
+  exponential tail (rate alpha) in L, not the integrable spike ``rho^(alpha - 1)`` that
+  stops a sampler in reward or policy-logit coordinates (see :mod:`mergeirl.inference.mcmc`);
+* ``log c`` per task, ``log alpha`` per state and ``log beta`` (priors of DESIGN.md with
+  their log-Jacobians).
+
+The likelihood is ``sum N log softmax(c Q*(rho))`` with ``Q*`` the optimal Q of ``(T, rho,
+gamma)`` (exact policy iteration, :func:`mergeirl.solve.solve_exact_batch`).  Its gradient
+is exact wherever the greedy policy is unique:
+
+    dL/dQ = G_Q = c (N - N_s pi),   dL/dc = sum (N - N_s pi) Q,
+    dL/drho[s, a] = G_Q[s, a] + gamma u[s] 1{a = greedy(s)},   (I - gamma P_g)^T u = T^T G_Q,
+
+(one banded solve per task; T reaches only nearby states), then through ``rho =
+softmax(L)`` per row.  Nothing here is an approximation of the thesis's model: the target
+is its posterior in other coordinates.  ``divide=True`` divides each task's
+log-likelihood by its number of trajectories, as the thesis does.
+
+References: Hoffman & Gelman (2014), NUTS; Devroye (1986), *Non-Uniform Random Variate
+Generation*, IX.4 (Dirichlet from Gammas); Betancourt & Girolami (2015), *Hamiltonian
+Monte Carlo for hierarchical models* (why the scale of a coordinate should not depend on
+another).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.linalg import solve_banded
+from scipy.special import digamma, gammaln, logsumexp
+
+from mergeirl.mdp import MDP
+from mergeirl.solve import as_sparse, solve_exact_batch
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each block lives in the flat parameter vector."""
+
+    M: int
+    S: int
+    A: int
+
+    @property
+    def size(self) -> int:
+        return self.M * self.S * self.A + self.S + 1 + self.M
+
+    def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+        """``(L (M, S, A), log_alpha (S,), log_beta, log_c (M,))`` of a flat vector."""
+        n = self.M * self.S * self.A
+        return (x[:n].reshape(self.M, self.S, self.A), x[n:n + self.S], float(x[n + self.S]),
+                x[n + self.S + 1:])
+
+    def join(self, L: np.ndarray, log_alpha: np.ndarray, log_beta: float,
+             log_c: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.ravel(L), np.ravel(log_alpha), [log_beta], np.ravel(log_c)])
+
+
+class Target:
+    """Log posterior and its gradient over the flat log-reward coordinates (module doc)."""
+
+    def __init__(self, N: np.ndarray, weight: np.ndarray, mdp: MDP, *, eta_alpha: float,
+                 eta_beta: float) -> None:
+        self.N = np.asarray(N, dtype=np.float64)
+        self.weight = np.asarray(weight, dtype=np.float64)
+        M, S, A = self.N.shape
+        self.layout = Layout(M, S, A)
+        self.T = np.asarray(mdp.T, dtype=np.float64)
+        self.Ts = as_sparse(self.T)
+        self.gamma = float(mdp.gamma)
+        self.eta_alpha = float(eta_alpha)
+        self.eta_beta = float(eta_beta)
+        self.Ns = self.N.sum(axis=2, keepdims=True)
+        nz_s, nz_t = np.nonzero(self.T.sum(axis=1))
+        self.band = max(1, int(np.max(np.abs(nz_s - nz_t))) if nz_s.size else 1)
+
+    # -- pieces -----------------------------------------------------------------------------
+    def rewards(self, L: np.ndarray) -> np.ndarray:
+        return np.exp(L - logsumexp(L, axis=2, keepdims=True))
+
+    def solve(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Optimal Q (M, S, A) and greedy policy (M, S) of each task's reward."""
+        _, Q, pol, _ = solve_exact_batch(self.Ts, rho, self.gamma)
+        return Q, pol
+
+    def policy(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(pi, c, rho)`` at a flat point: pi = softmax(c Q*(rho))."""
+        L, _, _, log_c = self.layout.split(np.asarray(x, dtype=np.float64))
+        rho = self.rewards(L)
+        Q, _ = self.solve(rho)
+        c = np.exp(log_c)
+        z = c[:, None, None] * Q
+        return np.exp(z - logsumexp(z, axis=2, keepdims=True)), c, rho
+
+    def _adjoint(self, pol: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """u with ``(I - gamma P_pol)^T u = w`` (banded solve)."""
+        S, b = self.layout.S, self.band
+        Pg = self.T[np.arange(S), pol]  # (S, S)
+        Mt = (np.eye(S) - self.gamma * Pg).T
+        ab = np.zeros((2 * b + 1, S))
+        for k in range(-b, b + 1):
+            diag = np.diagonal(Mt, k)
+            if k >= 0:
+                ab[b - k, k:] = diag
+            else:
+                ab[b - k, :S + k] = diag
+        return solve_banded((b, b), ab, w)
+
+    # -- the density ------------------------------------------------------------------------
+    def value_and_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """``(log posterior, gradient)`` at a flat point, up to a constant; ``-inf`` off support."""
+        x = np.asarray(x, dtype=np.float64)
+        lay = self.layout
+        if not np.all(np.isfinite(x)):
+            return -np.inf, np.zeros(lay.size)
+        L, log_alpha, log_beta, log_c = lay.split(x)
+        with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+            alpha, beta, c = np.exp(log_alpha), np.exp(log_beta), np.exp(log_c)
+            eL = np.exp(L)
+            rho = self.rewards(L)
+        if not (np.all(np.isfinite(rho)) and np.all(np.isfinite(eL)) and np.all(np.isfinite(c))
+                and np.all(alpha > 0) and np.isfinite(beta)):
+            return -np.inf, np.zeros(lay.size)
+        Q, pol = self.solve(rho)
+        z = c[:, None, None] * Q
+        logpi = z - logsumexp(z, axis=2, keepdims=True)
+        resid = self.weight[:, None, None] * (self.N - self.Ns * np.exp(logpi))
+        loglik = float(np.sum(self.weight * np.sum(self.N * logpi, axis=(1, 2))))
+        GQ = c[:, None, None] * resid
+        d_rho = GQ.copy()
+        S = lay.S
+        for m in range(lay.M):
+            w = np.einsum("sat,sa->t", self.T, GQ[m])
+            d_rho[m, np.arange(S), pol[m]] += self.gamma * self._adjoint(pol[m], w)
+        d_L = rho * (d_rho - np.sum(rho * d_rho, axis=2, keepdims=True))
+        a = alpha[None, :, None]
+        prior_L = float(np.sum(a * L - eL - gammaln(a)))
+        d_L += a - eL
+        d_log_alpha = (alpha * np.sum(L - digamma(a), axis=(0, 2))
+                       + 1.0 - self.eta_alpha * alpha)
+        prior_c = float(np.sum(log_beta - beta * c + log_c))
+        d_log_c = np.sum(resid * Q, axis=(1, 2)) * c - beta * c + 1.0
+        hyper = (float(np.sum(np.log(self.eta_alpha) - self.eta_alpha * alpha + log_alpha))
+                 + np.log(self.eta_beta) - self.eta_beta * beta + log_beta)
+        d_log_beta = lay.M - beta * float(np.sum(c)) + 1.0 - self.eta_beta * beta
+        lp = loglik + prior_L + prior_c + hyper
+        grad = lay.join(d_L, d_log_alpha, d_log_beta, d_log_c)
+        if not (np.isfinite(lp) and np.all(np.isfinite(grad))):
+            return -np.inf, np.zeros(lay.size)
+        return float(lp), grad
+
+    # -- a start ----------------------------------------------------------------------------
+    def start(self, rng: np.random.Generator, *, jitter: float = 0.1, alpha0: float = 0.1,
+              c_factor: float = 1.05, floor: float = 1e-8) -> np.ndarray:
+        """A start near the smoothed empirical policy: its rewards through the inverse
+        Bellman map (:mod:`mergeirl.inference.mcmc`) at ``c = c_factor c_min``, clipped at
+        ``floor`` where ``c_factor < 1`` makes them negative, as log-Gammas with seeded
+        jitter on L."""
+        from mergeirl.inference.mcmc import inverse_bellman_d
+
+        lay = self.layout
+        p = (self.N + 0.5) / (self.Ns + 0.5 * lay.A)
+        ell = np.log(p)
+        ell -= ell.mean(axis=2, keepdims=True)
+        Pbar = self.T.mean(axis=1)
+        K0 = self.gamma * np.linalg.solve(np.eye(lay.S) - self.gamma * Pbar, Pbar)
+        D = inverse_bellman_d(ell, self.T, K0, self.gamma)
+        c = -lay.A * D.min(axis=(1, 2)) * c_factor
+        rho = np.maximum(1.0 / lay.A + D / c[:, None, None], floor)
+        rho /= rho.sum(axis=2, keepdims=True)
+        L = np.log(rho) + jitter * rng.normal(size=rho.shape)
+        return lay.join(L, np.full(lay.S, np.log(alpha0)), float(np.log(0.2)), np.log(c))
+
+
+def numpyro_potential(target: Target):  # type: ignore[no-untyped-def]
+    """The potential ``-log posterior`` of ``{"x": flat}`` for numpyro, with its exact gradient
+    from :meth:`Target.value_and_grad` (a host callback; NUTS sees a smooth JAX function)."""
+    import jax
+    import jax.numpy as jnp
+
+    n = target.layout.size
+    shapes = (jax.ShapeDtypeStruct((), jnp.float64), jax.ShapeDtypeStruct((n,), jnp.float64))
+
+    def host(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lp, g = target.value_and_grad(np.asarray(x))
+        return np.asarray(-lp, dtype=np.float64), np.asarray(-g, dtype=np.float64)
+
+    @jax.custom_vjp
+    def potential_x(x):  # type: ignore[no-untyped-def]
+        return jax.pure_callback(host, shapes, x)[0]
+
+    def fwd(x):  # type: ignore[no-untyped-def]
+        v, g = jax.pure_callback(host, shapes, x)
+        return v, g
+
+    def bwd(g, ct):  # type: ignore[no-untyped-def]
+        return (ct * g,)
+
+    potential_x.defvjp(fwd, bwd)
+    return lambda params: potential_x(params["x"])
+
+
+def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitored: np.ndarray,
+              mdp: MDP, progress: bool = False) -> dict[str, np.ndarray]:
+    """One NUTS chain over the log-reward coordinates; the same outputs as
+    :func:`mergeirl.inference.mcmc.run_chain`."""
+    from mergeirl.inference.mcmc import _jax, chain_seed
+
+    jax = _jax()
+    import jax.numpy as jnp
+    from numpyro.infer import MCMC, NUTS
+
+    target = Target(data["N"], data["weight"], mdp, eta_alpha=cfg.eta_alpha,
+                    eta_beta=cfg.eta_beta)
+    kernel = NUTS(potential_fn=numpyro_potential(target), max_tree_depth=cfg.max_tree_depth,
+                  target_accept_prob=cfg.target_accept, dense_mass=False)
+    mc = MCMC(kernel, num_warmup=cfg.warmup, num_samples=cfg.draws, num_chains=1,
+              progress_bar=progress, chain_method="sequential")
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(chain, 1)))
+    x0 = target.start(rng, jitter=cfg.init_jitter, c_factor=cfg.init_c_factor)
+    mc.run(jax.random.PRNGKey(chain_seed(seed, chain)), init_params={"x": jnp.asarray(x0)},
+           extra_fields=("accept_prob", "diverging", "num_steps", "adapt_state.step_size"))
+    xs = np.asarray(mc.get_samples()["x"])
+    extra = mc.get_extra_fields()
+    lay = target.layout
+    pis, cs, rhos, log_alpha, log_beta = [], [], [], [], []
+    for x in xs:
+        pi, c, rho = target.policy(x)
+        _, la, lb, _ = lay.split(x)
+        pis.append(pi)
+        cs.append(c)
+        rhos.append(rho)
+        log_alpha.append(la)
+        log_beta.append(lb)
+    pi_s = np.stack(pis)
+    mi = monitored
+    return {
+        "policy_mean": pi_s.mean(axis=0),
+        "reward_mean": np.stack(rhos).mean(axis=0),
+        "c": np.stack(cs),
+        "beta": np.exp(np.asarray(log_beta)),
+        "alpha_mean": np.exp(np.stack(log_alpha)).mean(axis=0),
+        "policy_trace": pi_s[:, mi[:, 0], mi[:, 1], mi[:, 2]].astype(np.float32),
+        "accept_prob": np.asarray(extra["accept_prob"]).mean(),
+        "step_size": np.asarray(extra["adapt_state.step_size"])[-1],
+        "num_steps_mean": np.asarray(extra["num_steps"]).mean(),
+        "divergences": np.asarray(extra["diverging"]).sum(),
+    }
