@@ -175,9 +175,14 @@ def test_demo_then_run_from_files_to_findings(tmp_path, capsys):
     cfg_file.write_text('[infer]\nmethod = "lw"\nseed = 3\n[infer.lw]\nsamples = 300\n'
                         "[extract]\nseed = 3\n[sections]\nseed = 3\n[report]\ndpi = 40\n")
     again = tmp_path / "again"
+    capsys.readouterr()  # what demo() printed
     assert cli_main(["run", str(run / "data" / "trajectories-sim.txt"), "--run", str(again),
                      "--config", str(cfg_file), "--quiet"]) == 0
-    assert capsys.readouterr().out.strip() == str(again / "report.html")
+    captured = capsys.readouterr()
+    assert captured.out.strip() == str(again / "report.html")
+    # 300 prior samples are degenerate: the infer stage's warning, once, as one line
+    warned = [line for line in captured.err.splitlines() if "effective sample size" in line]
+    assert len(warned) == 1 and warned[0].startswith("warning: likelihood weighting")
     a = json.loads((run / "sections.json").read_text())["bounds"]
     b = json.loads((again / "sections.json").read_text())["bounds"]
     assert a == b

@@ -85,6 +85,9 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
                              lambda s: "bounds " + ", ".join(f"{lo:g}-{hi:g}" for lo, hi in s["bounds"]))
     out["infer"] = _stage(3, f"infer ({method})", progress,
                           lambda: infer_run(run, method=method, **fit_opts, progress=progress))
+    if isinstance(out["infer"], dict) and out["infer"].get("warning"):
+        # the same one line as `mergeirl infer` (not converged, or a degenerate weighting)
+        sys.stderr.write(f"warning: {out['infer']['warning']}\n")
     refit = {k: v for k, v in fit_opts.items() if k != "seed"}
     out["evaluate"] = _stage(4, "evaluate", progress,
                              lambda: evaluate_run(run, truth=truth, fraction=ev["fraction"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 
 HELP = "simulate three-section traffic with known rewards and run the whole pipeline on it"
 
@@ -23,7 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from mergeirl.config import load_config
     from mergeirl.errors import InputError
+    from mergeirl.inference.lw import LowESSWarning
     from mergeirl.pipeline import demo
+
+    # the pipeline prints the infer stage's warning as one line; not the warnings module's copy
+    warnings.simplefilter("ignore", LowESSWarning)
 
     if args.vehicles is not None and args.vehicles < 2:
         raise InputError(f"--vehicles: need at least 2, got {args.vehicles}")

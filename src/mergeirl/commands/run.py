@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 
 HELP = "run every stage on NGSIM files with one TOML config (defaults: the thesis's)"
 
@@ -24,7 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from mergeirl.config import load_config, set_seed
+    from mergeirl.inference.lw import LowESSWarning
     from mergeirl.pipeline import run_pipeline
+
+    # the pipeline prints the infer stage's warning as one line; not the warnings module's copy
+    warnings.simplefilter("ignore", LowESSWarning)
 
     cfg = load_config(args.config, {"infer.method": args.method, "evaluate.truth": args.truth})
     if args.seed is not None:

@@ -42,19 +42,21 @@ Chains run independently (one task each) through :mod:`mergeirl.inference.backen
 the same seed gives the same draws in-process, on a local Dask cluster or on a remote one.
 
 What mixes and what does not (measured; see ``benchmarks/bench_mcmc.py``,
-``benchmarks/diag_mcmc_geometry.py`` and the README).  The posterior mean policy is
-close to the truth at visited states and two seeds agree, but the chains do not converge
-by split R-hat.  With the prior's small Dirichlet concentrations (alpha ~ 0.1) the
-reward of an action never taken at a state has an integrable spike ``(alpha - 1) log
-rho`` at its face ``rho = 0`` that the data do not resist, so leapfrog trajectories
-slide onto the face (even with c fixed and only well-visited states sampled).  Even
-without the face terms the chains stall: ``c^-(S(A-1))`` presses c onto ``c_min(ell)``,
-a maximum of linear functions, so the log density has kinks of about ``S (A-1) A / c``
-per unit logit where the smallest reward changes entry; integrating c out instead leaves
-spikes ``|delta|^(2 alpha - 1)`` where the two smallest rewards tie.  The posterior over
-policies is itself singular there, so a sampler that converges needs charts that follow
-the floor or a method built for piecewise-smooth targets.  Treat the R-hat/ESS in
-``summary.json`` as the honest verdict on a run.
+``benchmarks/diag_mcmc_geometry.py`` and the README).  In both charts the posterior mean
+policy is close to the truth at visited states and two seeds agree, but the chains do not
+converge by split R-hat.  This chart stalls: with the prior's small Dirichlet
+concentrations (alpha ~ 0.1) the reward of an action never taken at a state has an
+integrable spike ``(alpha - 1) log rho`` at its face ``rho = 0`` that the data do not
+resist, so leapfrog trajectories slide onto the face (even with c fixed and only
+well-visited states sampled).  Even without the face terms the chains stall:
+``c^-(S(A-1))`` presses c onto ``c_min(ell)``, a maximum of linear functions, so the log
+density has kinks of about ``S (A-1) A / c`` per unit logit where the smallest reward
+changes entry; integrating c out instead leaves spikes ``|delta|^(2 alpha - 1)`` where the
+two smallest rewards tie.  The log-Gamma reward chart (:mod:`mergeirl.inference.logreward`)
+has none of these singularities and comes an order of magnitude closer (policy R-hat max
+2.5-7 instead of 39-56, c R-hat 1.4-2.6 instead of 2.5-70, seeds agreeing on c to 1%), but
+c and the spread of the visited rows' rewards (c Q is what the data pin) still move
+slowly together.  Treat the R-hat/ESS in ``summary.json`` as the honest verdict on a run.
 
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
 ``diagnostics`` (split R-hat, effective sample size; Gelman et al., *BDA3*, 11.4-11.5).
