@@ -165,15 +165,13 @@ class Target:
         Bellman map (:mod:`mergeirl.inference.mcmc`) at ``c = c_factor c_min``, clipped at
         ``floor`` where ``c_factor < 1`` makes them negative, as log-Gammas with seeded
         jitter on L."""
-        from mergeirl.inference.mcmc import inverse_bellman_d
+        from mergeirl.inference.mcmc import bellman_k0, inverse_bellman_d
 
         lay = self.layout
         p = (self.N + 0.5) / (self.Ns + 0.5 * lay.A)
         ell = np.log(p)
         ell -= ell.mean(axis=2, keepdims=True)
-        Pbar = self.T.mean(axis=1)
-        K0 = self.gamma * np.linalg.solve(np.eye(lay.S) - self.gamma * Pbar, Pbar)
-        D = inverse_bellman_d(ell, self.T, K0, self.gamma)
+        D = inverse_bellman_d(ell, self.T, bellman_k0(self.T, self.gamma), self.gamma)
         c = -lay.A * D.min(axis=(1, 2)) * c_factor
         rho = np.maximum(1.0 / lay.A + D / c[:, None, None], floor)
         rho /= rho.sum(axis=2, keepdims=True)

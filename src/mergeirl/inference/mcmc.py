@@ -195,6 +195,13 @@ def whitening(N: np.ndarray, weight: np.ndarray, cfg: MCMCConfig) -> tuple[np.nd
     return mu, B
 
 
+def bellman_k0(T: np.ndarray, gamma: float) -> np.ndarray:
+    """``K0 = gamma (I - gamma Pbar)^{-1} Pbar`` with ``Pbar = mean_a T[:, a, :]`` (module doc):
+    the constant part of the per-state shift ``k0 = K0 L`` of the inverse Bellman map."""
+    Pbar = np.asarray(T, dtype=np.float64).mean(axis=1)
+    return gamma * np.linalg.solve(np.eye(Pbar.shape[0]) - gamma * Pbar, Pbar)
+
+
 def inverse_bellman_d(ell: Any, T: Any, K0: Any, gamma: float, xp: Any = np) -> Any:
     """``D`` (M, S, A) of the inverse Bellman map for centred logits ``ell`` (module docstring):
 
@@ -217,10 +224,8 @@ def _prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, cfg: MCMCConfig) -> di
     else:
         weight = np.ones(N.shape[0])
     T = np.asarray(mdp.T, dtype=np.float64)
-    S = mdp.n_states
     g = float(mdp.gamma)
-    Pbar = T.mean(axis=1)
-    K0 = g * np.linalg.solve(np.eye(S) - g * Pbar, Pbar)
+    K0 = bellman_k0(T, g)
     mu, B = whitening(N, weight, cfg)
     return {"N": N, "weight": weight, "T": T, "K0": K0, "mu": mu, "B": B,
             "gamma": np.array(g), "eta_alpha": np.array(cfg.eta_alpha),
