@@ -55,8 +55,9 @@ changes entry; integrating c out instead leaves spikes ``|delta|^(2 alpha - 1)``
 two smallest rewards tie.  The log-Gamma reward chart (:mod:`mergeirl.inference.logreward`)
 has none of these singularities and comes an order of magnitude closer (policy R-hat max
 2.5-7 instead of 39-56, c R-hat 1.4-2.6 instead of 2.5-70, seeds agreeing on c to 1%), but
-c and the spread of the visited rows' rewards (c Q is what the data pin) still move
-slowly together.  Treat the R-hat/ESS in ``summary.json`` as the honest verdict on a run.
+its chains still mix slowly, and not because of c or alpha: with either pinned the policy
+entries mix no better (``benchmarks/diag_logreward_blocks.py``), so the slow directions are
+among the rewards, most likely combinations across states coupled by the Bellman equation.  Treat the R-hat/ESS in ``summary.json`` as the honest verdict on a run.
 
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
 ``diagnostics`` (split R-hat, effective sample size; Gelman et al., *BDA3*, 11.4-11.5).
