@@ -211,7 +211,7 @@ def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitore
               mdp: MDP, progress: bool = False) -> dict[str, np.ndarray]:
     """One NUTS chain over the log-reward coordinates; the same outputs as
     :func:`mergeirl.inference.mcmc.run_chain`."""
-    from mergeirl.inference.mcmc import _jax, chain_seed
+    from mergeirl.inference.mcmc import _jax, chain_seed, chain_summary
 
     jax = _jax()
     import jax.numpy as jnp
@@ -239,17 +239,5 @@ def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitore
         rhos.append(rho)
         log_alpha.append(la)
         log_beta.append(lb)
-    pi_s = np.stack(pis)
-    mi = monitored
-    return {
-        "policy_mean": pi_s.mean(axis=0),
-        "reward_mean": np.stack(rhos).mean(axis=0),
-        "c": np.stack(cs),
-        "beta": np.exp(np.asarray(log_beta)),
-        "alpha_mean": np.exp(np.stack(log_alpha)).mean(axis=0),
-        "policy_trace": pi_s[:, mi[:, 0], mi[:, 1], mi[:, 2]].astype(np.float32),
-        "accept_prob": np.asarray(extra["accept_prob"]).mean(),
-        "step_size": np.asarray(extra["adapt_state.step_size"])[-1],
-        "num_steps_mean": np.asarray(extra["num_steps"]).mean(),
-        "divergences": np.asarray(extra["diverging"]).sum(),
-    }
+    return chain_summary(np.stack(pis), np.stack(cs), np.stack(rhos), np.exp(np.asarray(log_beta)),
+                         np.exp(np.stack(log_alpha)), extra, monitored)

@@ -338,14 +338,23 @@ def run_chain(chain: int, *, data: dict[str, np.ndarray], cfg: MCMCConfig, seed:
         return pi, c, jnp.exp(log_rho)
 
     pi, c, rho = jax.lax.map(summarise, samples, batch_size=50)
-    pi = np.asarray(pi)
+    return chain_summary(np.asarray(pi), np.asarray(c), np.asarray(rho),
+                         np.exp(np.asarray(samples["log_beta"])),
+                         np.exp(np.asarray(samples["log_alpha"])), extra, monitored)
+
+
+def chain_summary(pi: np.ndarray, c: np.ndarray, rho: np.ndarray, beta: np.ndarray,
+                  alpha: np.ndarray, extra: dict[str, Any],
+                  monitored: np.ndarray) -> dict[str, np.ndarray]:
+    """What one chain returns to :func:`fit`, from its draws (draws first) of the policy,
+    c, reward, beta and alpha and numpyro's extra fields; the same for both charts."""
     mi = monitored
     return {
         "policy_mean": pi.mean(axis=0),
-        "reward_mean": np.asarray(rho).mean(axis=0),
-        "c": np.asarray(c),
-        "beta": np.exp(np.asarray(samples["log_beta"])),
-        "alpha_mean": np.exp(np.asarray(samples["log_alpha"])).mean(axis=0),
+        "reward_mean": rho.mean(axis=0),
+        "c": c,
+        "beta": beta,
+        "alpha_mean": alpha.mean(axis=0),
         "policy_trace": pi[:, mi[:, 0], mi[:, 1], mi[:, 2]].astype(np.float32),
         "accept_prob": np.asarray(extra["accept_prob"]).mean(),
         "step_size": np.asarray(extra["adapt_state.step_size"])[-1],
