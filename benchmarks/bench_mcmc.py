@@ -57,7 +57,9 @@ def main() -> int:
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--draws", type=int, default=150)
-    ap.add_argument("--chart", choices=("rewards", "logits"), default="rewards",
+    from mergeirl.inference.mcmc import CHARTS
+
+    ap.add_argument("--chart", choices=CHARTS, default="rewards",
                     help="the NUTS chart (mergeirl.inference.mcmc.CHARTS)")
     ap.add_argument("--max-tree-depth", type=int, default=7)
     ap.add_argument("--workers", type=int, default=2, help="chains in parallel processes")

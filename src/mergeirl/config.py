@@ -191,6 +191,7 @@ def _validate(cfg: dict[str, Any]) -> None:
 def _choices(cfg: dict[str, Any]) -> list[tuple[str, Any, tuple[str, ...]]]:
     """(key, value, allowed values) of the keys that name a choice, from the stages' own lists."""
     from mergeirl import sections
+    from mergeirl.inference.mcmc import CHARTS
     from mergeirl.inference.proposals import PROPOSALS
 
     sec = cfg["sections"]
@@ -199,7 +200,7 @@ def _choices(cfg: dict[str, Any]) -> list[tuple[str, Any, tuple[str, ...]]]:
             ("sections.unseen", sec["unseen"], tuple(sections.UNSEEN_RULES)),
             ("sections.into", sec["into"], ("closest", "previous")),
             ("infer.lw.proposal", cfg["infer"]["lw"]["proposal"], tuple(PROPOSALS)),
-            ("infer.mcmc.chart", cfg["infer"]["mcmc"]["chart"], ("rewards", "logits"))]
+            ("infer.mcmc.chart", cfg["infer"]["mcmc"]["chart"], tuple(CHARTS))]
 
 
 def _dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:

@@ -470,7 +470,7 @@ def neighbour_test(y: Any, state: Any, action: Any, vehicle: Any, n_states: int,
     ca = np.bincount(sa[~side_b], minlength=size).reshape(shape)
     cb = np.bincount(sa[side_b], minlength=size).reshape(shape)
     d = section_distance(ca, cb, unseen=unseen)
-    if math.isnan(d) or len(veh) == 0:
+    if math.isnan(d):  # no state seen on both sides (or no frames): nothing to test
         return d, 1.0
     q = ca.sum() / (ca.sum() + cb.sum())
     rng = np.random.default_rng([seed, lo, mid, hi])

@@ -34,6 +34,8 @@ def _positive(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mergeirl.inference.mcmc import CHARTS
+
     parser.add_argument("run", metavar="RUN", help="run folder (trajectories, MDP, sections)")
     parser.add_argument("--method", choices=("lw", "mcmc"), default=None,
                         help=f"inference method (default: {default_method()})")
@@ -70,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chains", type=_positive, default=None, help="mcmc: number of chains")
     parser.add_argument("--warmup", type=_positive, default=None, help="mcmc: warm-up steps")
     parser.add_argument("--draws", type=_positive, default=None, help="mcmc: draws per chain")
-    parser.add_argument("--chart", choices=("rewards", "logits"), default=None,
+    parser.add_argument("--chart", choices=CHARTS, default=None,
                         help="mcmc: NUTS over log-Gamma rewards (default) or policy logits")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

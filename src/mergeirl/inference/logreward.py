@@ -80,8 +80,7 @@ class Target:
         self.eta_alpha = float(eta_alpha)
         self.eta_beta = float(eta_beta)
         self.Ns = self.N.sum(axis=2, keepdims=True)
-        nz_s, nz_t = np.nonzero(self.T.sum(axis=1))
-        self.band = max(1, int(np.max(np.abs(nz_s - nz_t))) if nz_s.size else 1)
+        self.band = max(1, self.Ts.bandwidth)  # T reaches only states this close
 
     # -- pieces -----------------------------------------------------------------------------
     def rewards(self, L: np.ndarray) -> np.ndarray:
@@ -165,11 +164,10 @@ class Target:
         Bellman map (:mod:`mergeirl.inference.mcmc`) at ``c = c_factor c_min``, clipped at
         ``floor`` where ``c_factor < 1`` makes them negative, as log-Gammas with seeded
         jitter on L."""
-        from mergeirl.inference.mcmc import bellman_k0, inverse_bellman_d
+        from mergeirl.inference.mcmc import bellman_k0, inverse_bellman_d, smoothed_empirical
 
         lay = self.layout
-        p = (self.N + 0.5) / (self.Ns + 0.5 * lay.A)
-        ell = np.log(p)
+        ell = np.log(smoothed_empirical(self.N))
         ell -= ell.mean(axis=2, keepdims=True)
         D = inverse_bellman_d(ell, self.T, bellman_k0(self.T, self.gamma), self.gamma)
         c = -lay.A * D.min(axis=(1, 2)) * c_factor

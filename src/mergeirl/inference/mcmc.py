@@ -173,6 +173,12 @@ def centred_basis(n_actions: int) -> np.ndarray:
     return u[:, : A - 1]
 
 
+def smoothed_empirical(N: np.ndarray) -> np.ndarray:
+    """Per-state action frequencies with half a count added to every action (M, S, A): the
+    point both charts start from."""
+    return (N + 0.5) / (N.sum(axis=2, keepdims=True) + 0.5 * N.shape[2])
+
+
 def whitening(N: np.ndarray, weight: np.ndarray, cfg: MCMCConfig) -> tuple[np.ndarray, np.ndarray]:
     """Centre ``mu`` (M, S, A) and per-state factors ``B`` (M, S, A, A-1): ``ell = mu + B z``.
 
@@ -183,7 +189,7 @@ def whitening(N: np.ndarray, weight: np.ndarray, cfg: MCMCConfig) -> tuple[np.nd
     M, S, A = N.shape
     H = centred_basis(A)
     n_s = N.sum(axis=2, keepdims=True)
-    p = (N + 0.5) / (n_s + 0.5 * A)
+    p = smoothed_empirical(N)
     logp = np.log(p)
     mu = logp - logp.mean(axis=2, keepdims=True)
     cov = np.einsum("msa,ab->msab", p, np.eye(A)) - np.einsum("msa,msb->msab", p, p)
