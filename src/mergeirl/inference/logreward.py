@@ -36,10 +36,16 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_banded
-from scipy.special import digamma, gammaln, logsumexp
+from scipy.special import digamma, gammaln
 
 from mergeirl.mdp import MDP
 from mergeirl.solve import as_sparse, solve_exact_batch
+
+
+def _log_softmax(z: np.ndarray) -> np.ndarray:
+    """log softmax over the last axis (scipy's logsumexp costs 3x more at these sizes)."""
+    z = z - z.max(axis=-1, keepdims=True)
+    return z - np.log(np.exp(z).sum(axis=-1, keepdims=True))
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,7 @@ class Target:
         M, S, A = self.N.shape
         self.layout = Layout(M, S, A)
         self.T = np.asarray(mdp.T, dtype=np.float64)
+        self.T_flat = self.T.reshape(S * A, S)
         self.Ts = as_sparse(self.T)
         self.gamma = float(mdp.gamma)
         self.eta_alpha = float(eta_alpha)
@@ -84,7 +91,7 @@ class Target:
 
     # -- pieces -----------------------------------------------------------------------------
     def rewards(self, L: np.ndarray) -> np.ndarray:
-        return np.exp(L - logsumexp(L, axis=2, keepdims=True))
+        return np.exp(_log_softmax(L))
 
     def solve(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Optimal Q (M, S, A) and greedy policy (M, S) of each task's reward."""
@@ -97,22 +104,20 @@ class Target:
         rho = self.rewards(L)
         Q, _ = self.solve(rho)
         c = np.exp(log_c)
-        z = c[:, None, None] * Q
-        return np.exp(z - logsumexp(z, axis=2, keepdims=True)), c, rho
+        return np.exp(_log_softmax(c[:, None, None] * Q)), c, rho
 
     def _adjoint(self, pol: np.ndarray, w: np.ndarray) -> np.ndarray:
         """u with ``(I - gamma P_pol)^T u = w`` (banded solve)."""
-        S, b = self.layout.S, self.band
-        Pg = self.T[np.arange(S), pol]  # (S, S)
-        Mt = (np.eye(S) - self.gamma * Pg).T
-        ab = np.zeros((2 * b + 1, S))
-        for k in range(-b, b + 1):
-            diag = np.diagonal(Mt, k)
-            if k >= 0:
-                ab[b - k, k:] = diag
-            else:
-                ab[b - k, :S + k] = diag
-        return solve_banded((b, b), ab, w)
+        S, b, Ts = self.layout.S, self.band, self.Ts
+        rows = np.arange(S)
+        # (I - gamma P)^T[i, j] = delta_ij - gamma P[j, i] sits at ab[b + i - j, j]; the
+        # padding slots of SparseT carry (s, 0.0) and add nothing.
+        nxt, prob = Ts.nxt[rows, pol], Ts.prob[rows, pol]  # (S, width)
+        flat = ((b + nxt - rows[:, None]) * S + rows[:, None]).ravel()
+        ab = np.bincount(flat, weights=-self.gamma * prob.ravel(),
+                         minlength=(2 * b + 1) * S).reshape(2 * b + 1, S)
+        ab[b] += 1.0
+        return solve_banded((b, b), ab, w, check_finite=False)
 
     # -- the density ------------------------------------------------------------------------
     def value_and_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
@@ -130,15 +135,14 @@ class Target:
                 and np.all(alpha > 0) and np.isfinite(beta)):
             return -np.inf, np.zeros(lay.size)
         Q, pol = self.solve(rho)
-        z = c[:, None, None] * Q
-        logpi = z - logsumexp(z, axis=2, keepdims=True)
+        logpi = _log_softmax(c[:, None, None] * Q)
         resid = self.weight[:, None, None] * (self.N - self.Ns * np.exp(logpi))
         loglik = float(np.sum(self.weight * np.sum(self.N * logpi, axis=(1, 2))))
         GQ = c[:, None, None] * resid
         d_rho = GQ.copy()
         S = lay.S
         for m in range(lay.M):
-            w = np.einsum("sat,sa->t", self.T, GQ[m])
+            w = GQ[m].reshape(-1) @ self.T_flat  # T^T G_Q
             d_rho[m, np.arange(S), pol[m]] += self.gamma * self._adjoint(pol[m], w)
         d_L = rho * (d_rho - np.sum(rho * d_rho, axis=2, keepdims=True))
         a = alpha[None, :, None]
