@@ -9,6 +9,9 @@ distance between the two seeds' posterior means; and the held-out model comparis
 3-section and on single-policy data.
 
     .venv/bin/python benchmarks/bench_mcmc.py [--quick] [--chart rewards|logits] > mcmc.json
+    .venv/bin/python benchmarks/bench_mcmc.py --convergence-only --max-tree-depth 10
+
+``--convergence-only`` runs seed 0 alone (its fit, diagnostics and distance to the truth).
 
 Defaults: the log-reward chart, 2 chains in 2 processes, 200 warm-up + 150 draws, tree
 depth 7 (the old policy-logit figures: ``--chart logits --max-tree-depth 5``).
@@ -53,6 +56,8 @@ def prepare(tmp: Path, name: str, seed: int, single: bool):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer draws, no LW (a smoke run)")
+    ap.add_argument("--convergence-only", action="store_true",
+                    help="one seed's fit and its diagnostics only (for long settings)")
     ap.add_argument("--lw-samples", type=int, default=500_000)
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=200)
@@ -77,7 +82,7 @@ def main() -> int:
         traj, mdp, truth, N, n_traj = prepare(tmp, "three", 0, False)
         out["frames_per_task"] = N.sum(axis=(1, 2)).astype(int).tolist()
         runs = {}
-        for seed in (0, 1):
+        for seed in (0,) if args.convergence_only else (0, 1):
             t0 = time.perf_counter()
             res = mcmc.fit(N, n_traj, mdp, seed=seed, **kw)
             runs[seed] = res
@@ -88,10 +93,13 @@ def main() -> int:
                 "accept_prob": res.accept_prob.tolist(), "step_size": res.step_size.tolist(),
                 "num_steps_mean": res.num_steps_mean.tolist(), "c_mean": res.c_mean.tolist(),
             }
-        out["mcmc_seed_agreement_hellinger"] = weighted_hellinger(
-            runs[0].policy_mean, runs[1].policy_mean, N)
         out["empirical_hellinger_to_truth"] = weighted_hellinger(
             empirical_policy(N, smoothing=0.0 + 1e-9), truth["policies"], N)
+        if args.convergence_only:
+            print(json.dumps(out, indent=2, default=float))
+            return 0
+        out["mcmc_seed_agreement_hellinger"] = weighted_hellinger(
+            runs[0].policy_mean, runs[1].policy_mean, N)
         divided = mcmc.fit(N, n_traj, mdp, seed=0, divide=True, **kw)
         out["mcmc_divided_hellinger_to_truth"] = weighted_hellinger(
             divided.policy_mean, truth["policies"], N)

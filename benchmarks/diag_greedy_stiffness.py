@@ -13,12 +13,14 @@ Prints one JSON object (about 1.5 minutes).  On the bench's simulated thesis-siz
 * ``fisher_whitened``: after a short NUTS pilot (the shipped chart), the log posterior is
   whitened at the pilot's end point by its Fisher metric (``J^T F J`` with ``J = d(cQ)/d(L,
   log c)`` per task, plus the prior's curvature ``max(alpha, e^L)``).  At that point the
-  whitened curvature is close to 1 in random directions and at most ``top_eigenvalue``.
+  whitened curvature is close to 1 in random directions; ``largest_magnitude_eigenvalue``
+  (power iteration, with its sign: negative means the log posterior is not concave there).
 * ``leapfrog``: a leapfrog trajectory (step ``--step`` in whitened units, unit momentum)
-  from that point: the energy error, the number of greedy switches per step and where the
-  gradient is largest.  If the metric held along the way, the energy error would stay
-  O(step^2); instead it blows up within a fraction of a posterior standard deviation, at
-  states whose greedy action switched to a stickier one.
+  from that point: the energy error, the number of greedy switches per step, where the
+  gradient is largest, and the root-mean-square displacement per whitened coordinate (in
+  posterior standard deviations, had the metric held).  If the metric held along the way,
+  the energy error would stay near zero at this step size; instead it blows up within a
+  tenth of a standard deviation, with the largest gradients at sticky states.
 
 So no fixed metric (diagonal or dense) suits the whole posterior: NUTS must take the step
 size of the stiffest greedy configuration it meets (the ~0.005 of ``bench_mcmc.py``).
@@ -137,14 +139,14 @@ def main() -> int:
     eps = 1e-5
     for _ in range(30):  # power iteration on the whitened Hessian (finite differences)
         hv = (potential(z0 + eps * v)[1] - potential(z0 - eps * v)[1]) / (2 * eps)
-        top = float(v @ hv)
+        top = float(v @ hv)  # the eigenvalue of largest magnitude, with its sign
         v = hv / np.linalg.norm(hv)
     rand = []
     for _ in range(5):
         u = rng.normal(size=n)
         u /= np.linalg.norm(u)
         rand.append(float(u @ (potential(z0 + eps * u)[1] - potential(z0 - eps * u)[1]) / (2 * eps)))
-    out["fisher_whitened"] = {"top_eigenvalue": top, "random_direction_curvature": rand}
+    out["fisher_whitened"] = {"largest_magnitude_eigenvalue": top, "random_direction_curvature": rand}
 
     h, z, p = args.step, z0.copy(), rng.normal(size=n)
     u, g = potential(z)
@@ -159,7 +161,8 @@ def main() -> int:
         dH = u + 0.5 * p @ p - H0
         j = int(np.argmax(np.abs(g[:nL]))) if np.all(np.isfinite(g)) else -1
         m, s, _ = np.unravel_index(max(j, 0), (lay.M, lay.S, lay.A))
-        steps.append({"step": t + 1, "energy_error": float(dH), "greedy_switches": len(switched),
+        steps.append({"step": t + 1, "rms_displacement": float(np.linalg.norm(z) / np.sqrt(n)),
+                      "energy_error": float(dH), "greedy_switches": len(switched),
                       "max_gradient": float(np.abs(g[j])) if j >= 0 else None,
                       "at_task_state": [int(m), int(s)],
                       "greedy_self_loop_there": float(self_loop[s, pol[m, s]]),
@@ -167,10 +170,10 @@ def main() -> int:
         pol0 = pol
         if not np.isfinite(dH) or abs(dH) > 1e6:
             break
+    blown = next((st for st in steps if not abs(st["energy_error"]) <= 10), None)
     out["leapfrog"] = {"step": h, "trajectory": steps,
-                       "distance_travelled": float(np.linalg.norm(z)),
-                       "steps_before_energy_error_above_10": next(
-                           (st["step"] for st in steps if not abs(st["energy_error"]) <= 10), None)}
+                       "first_step_with_energy_error_above_10": blown and blown["step"],
+                       "rms_displacement_there": blown and blown["rms_displacement"]}
     print(json.dumps(out, indent=1, default=float))
     return 0
 

@@ -1,4 +1,4 @@
-"""Which block holds the log-reward chart back?  Prints one JSON object (about 12 minutes).
+"""Which block holds the log-reward chart back?  Prints one JSON object (about 9 minutes).
 
     .venv/bin/python benchmarks/diag_logreward_blocks.py [--warmup 300] [--draws 200]
 

@@ -160,3 +160,6 @@ def test_bad_settings_are_input_errors():
         mcmc.fit(N, np.ones(2), mdp, chains=0)
     with pytest.raises(InputError):
         mcmc.fit(N[:, :3], np.ones(2), mdp)
+    for depth in (0, mcmc.MAX_TREE_DEPTH + 1):
+        with pytest.raises(InputError, match="max_tree_depth"):
+            mcmc.fit(N, np.ones(2), mdp, max_tree_depth=depth, progress=False)

@@ -78,6 +78,7 @@ DEFAULTS: dict[str, Any] = {
         "mcmc": {
             "chart": "rewards",
             "chains": 2,
+            "max_tree_depth": 5,
             "warmup": 150,
             "draws": 100,
             "divide": False,
@@ -174,6 +175,7 @@ def _validate(cfg: dict[str, Any]) -> None:
         raise InputError(f"extract.gamma: must be between 0 and 1, got {ex['gamma']}")
     for name, val in (("extract.n_samples", ex["n_samples"]), ("infer.lw.samples", inf["lw"]["samples"]),
                       ("infer.mcmc.chains", inf["mcmc"]["chains"]), ("infer.mcmc.draws", inf["mcmc"]["draws"]),
+                      ("infer.mcmc.max_tree_depth", inf["mcmc"]["max_tree_depth"]),
                       ("report.dpi", cfg["report"]["dpi"])):
         if val < 1:
             raise InputError(f"{name}: must be at least 1, got {val}")

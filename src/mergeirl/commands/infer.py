@@ -72,6 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chains", type=_positive, default=None, help="mcmc: number of chains")
     parser.add_argument("--warmup", type=_positive, default=None, help="mcmc: warm-up steps")
     parser.add_argument("--draws", type=_positive, default=None, help="mcmc: draws per chain")
+    parser.add_argument("--max-tree-depth", type=_positive, default=None, metavar="D",
+                        help="mcmc: NUTS tree depth, up to 2^D - 1 leapfrog steps per draw "
+                             "(default 5; deeper mixes better, README 'What mixes')")
     parser.add_argument("--chart", choices=CHARTS, default=None,
                         help="mcmc: NUTS over log-Gamma rewards (default) or policy logits")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -118,7 +121,7 @@ def main(args: argparse.Namespace) -> int:
         else:
             from mergeirl.inference.mcmc import mcmc_run
 
-            extra = {k: getattr(args, k) for k in ("chains", "warmup", "draws", "chart")
+            extra = {k: getattr(args, k) for k in ("chains", "warmup", "draws", "chart", "max_tree_depth")
                      if getattr(args, k) is not None}
             if args.divide is not None:
                 extra["divide"] = args.divide

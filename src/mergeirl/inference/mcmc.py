@@ -53,11 +53,20 @@ well-visited states sampled).  Even without the face terms the chains stall:
 density has kinks of about ``S (A-1) A / c`` per unit logit where the smallest reward
 changes entry; integrating c out instead leaves spikes ``|delta|^(2 alpha - 1)`` where the
 two smallest rewards tie.  The log-Gamma reward chart (:mod:`mergeirl.inference.logreward`)
-has none of these singularities and comes an order of magnitude closer (policy R-hat max
-2.5-7 instead of 39-56, c R-hat 1.4-2.6 instead of 2.5-70, seeds agreeing on c to 1%), but
+has none of these singularities and comes much closer (43-48% of monitored entries with
+R-hat <= 1.05 instead of 0.1-0.2%, c R-hat 1.5-3.8 instead of 2.5-70, seeds agreeing on c
+to 1%), but
 its chains still mix slowly, and not because of c or alpha: with either pinned the policy
-entries mix no better (``benchmarks/diag_logreward_blocks.py``), so the slow directions are
-among the rewards, most likely combinations across states coupled by the Bellman equation.  Treat the R-hat/ESS in ``summary.json`` as the honest verdict on a run.
+entries mix no better (``benchmarks/diag_logreward_blocks.py``).  The slow directions come
+from the Bellman max: under greedy action ``a`` a state's value carries its own reward with
+gain ``1 / (1 - gamma T(s|s,a))``, and with ``gamma = 0.99`` and sticky states (self-loops
+up to 0.999) that gain differs between a state's actions by up to 100x.  So the curvature
+of the log posterior changes by up to that factor squared whenever a greedy action
+switches, which happens every few leapfrog steps; a dense Fisher metric fitted at one point
+fails a few steps away (``benchmarks/diag_greedy_stiffness.py``), and NUTS must take the step
+size of the stiffest configuration it meets.  Longer trajectories (``max_tree_depth``) help,
+at a cost linear in the number of steps.  Treat the R-hat/ESS in ``summary.json`` as the
+honest verdict on a run.
 
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
 ``diagnostics`` (split R-hat, effective sample size; Gelman et al., *BDA3*, 11.4-11.5).
@@ -85,6 +94,8 @@ CHARTS = ("rewards", "logits")
 # A run has converged when every monitored entry has split R-hat <= RHAT_OK and ESS >= ESS_OK.
 RHAT_OK = 1.05
 ESS_OK = 100.0
+# 2^15 - 1 leapfrog steps (~50 s) a draw is already far past any useful run.
+MAX_TREE_DEPTH = 15
 
 
 @dataclass(frozen=True)
@@ -436,8 +447,8 @@ def convergence_warning(diagnostics: dict[str, Any]) -> str | None:
 
 def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 2,
         chart: str = "rewards", warmup: int = 150, draws: int = 100, divide: bool = False,
-        workers: int | None = None, scheduler: str | None = None, progress: bool = True,
-        **options: Any) -> MCMCResult:
+        max_tree_depth: int = 5, workers: int | None = None, scheduler: str | None = None,
+        progress: bool = True, **options: Any) -> MCMCResult:
     """Sample the thesis's posterior with NUTS in log-Gamma reward coordinates
     (``chart="rewards"``, :mod:`mergeirl.inference.logreward`) or in policy-logit
     coordinates (``chart="logits"``, module doc); ``options`` are :class:`MCMCConfig` fields.
@@ -450,9 +461,12 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
     if chains < 1 or warmup < 1 or draws < 4:
         raise InputError(f"mcmc: need chains >= 1, warmup >= 1, draws >= 4 (got {chains}, {warmup}, {draws})")
     cfg = MCMCConfig(chains=chains, chart=chart, warmup=warmup, draws=draws, divide=divide,
-                     **options)
+                     max_tree_depth=max_tree_depth, **options)
     if cfg.chart not in CHARTS:
         raise InputError(f"mcmc: chart must be one of {list(CHARTS)}, got {cfg.chart!r}")
+    if not 1 <= cfg.max_tree_depth <= MAX_TREE_DEPTH:
+        raise InputError(f"mcmc: max_tree_depth must be between 1 and {MAX_TREE_DEPTH}, "
+                         f"got {cfg.max_tree_depth}")
     t0 = time.perf_counter()
     data = _prepare(N, n_traj, mdp, cfg)
     mon = monitored_entries(data["N"])
@@ -557,7 +571,8 @@ def compare_sections(traj: Any, mdp: MDP, *, ks: tuple[int, ...] = (1, 2, 3, 4),
 
 
 def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, chart: str = "rewards",
-             warmup: int = 150, draws: int = 100, divide: bool = False, workers: int | None = None,
+             warmup: int = 150, draws: int = 100, divide: bool = False, max_tree_depth: int = 5,
+             workers: int | None = None,
              scheduler: str | None = None, progress: bool = True, compare: bool = True,
              compare_ks: tuple[int, ...] = (1, 2, 3, 4), compare_warmup: int = 60,
              compare_draws: int = 30, **options: Any) -> dict[str, Any]:
@@ -579,8 +594,8 @@ def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, chart: str = "r
     if N.sum() == 0:
         raise InputError(f"{run}: no car-A frames inside the sections {bounds.tolist()}")
     res = fit(N, n_traj, mdp, seed=seed, chains=chains, chart=chart, warmup=warmup,
-              draws=draws, divide=divide, workers=workers, scheduler=scheduler,
-              progress=progress, **options)
+              draws=draws, divide=divide, max_tree_depth=max_tree_depth, workers=workers,
+              scheduler=scheduler, progress=progress, **options)
     summary = res.summary()
     summary.update({"bounds": bounds.tolist(), "n_traj": n_traj.tolist(),
                     "frames_per_task": N.sum(axis=(1, 2)).astype(int).tolist()})
@@ -600,7 +615,7 @@ def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, chart: str = "r
              beta_trace=res.beta_trace, alpha_mean=res.alpha_mean,
              policy_trace=res.policy_trace, monitored=res.monitored, counts=N)
     summary["config"] = {"seed": seed, "chains": chains, "chart": chart, "warmup": warmup,
-                         "draws": draws,
+                         "draws": draws, "max_tree_depth": max_tree_depth,
                          "divide": divide, **{k: v for k, v in options.items()}}
     write_json(run / rf.SUMMARY_JSON, summary)
     return summary
