@@ -123,6 +123,10 @@ def test_fit_recovers_policy_and_is_reproducible():
     assert (h * w).sum() / w.sum() < 0.05
     assert np.isfinite(a.c_mean).all() and (a.c_mean > 0).all()
     assert a.summary()["diagnostics"]["monitored_entries"] == a.monitored.shape[0]
+    # share of draws cut at 2^5 - 1 leapfrog steps: all of them exactly when the mean is 31
+    sat = np.asarray(a.summary()["tree_depth_saturation"])
+    assert a.summary()["max_tree_depth"] == 5 and ((sat >= 0) & (sat <= 1)).all()
+    np.testing.assert_array_equal(sat == 1.0, a.num_steps_mean == 31)
     # the summary warns exactly when the monitored entries have not converged
     assert ("warning" in a.summary()) == (a.diagnostics["converged"] is False)
 
@@ -138,6 +142,14 @@ def test_convergence_diagnostics_detect_stuck_chains():
     assert d["policy_rhat_max"] > 1.5 and d["converged"] is False
     msg = mcmc.convergence_warning(d)
     assert msg.startswith("mcmc chains have not converged") and "\n" not in msg
+    assert "tree depth" not in msg
+    # trajectories cut at the depth limit: the warning says how to lengthen them
+    d.update(max_tree_depth=5, tree_depth_saturation=[0.2, 0.9])
+    msg = mcmc.convergence_warning(d)
+    assert "90% of draws hit the tree depth limit 5" in msg and "--max-tree-depth 7" in msg
+    assert "4x" in msg and "\n" not in msg
+    d.update(tree_depth_saturation=[0.2, 0.3])
+    assert "tree depth" not in mcmc.convergence_warning(d)
     # one chain: R-hat undefined, convergence not judged, no warning
     one = mcmc.convergence(good[:1], rng.normal(size=(1, 300, 2)))
     assert one["converged"] is None and mcmc.convergence_warning(one) is None

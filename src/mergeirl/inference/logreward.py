@@ -242,4 +242,4 @@ def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitore
         log_alpha.append(la)
         log_beta.append(lb)
     return chain_summary(np.stack(pis), np.stack(cs), np.stack(rhos), np.exp(np.asarray(log_beta)),
-                         np.exp(np.stack(log_alpha)), extra, monitored)
+                         np.exp(np.stack(log_alpha)), extra, monitored, cfg.max_tree_depth)

@@ -140,6 +140,7 @@ class MCMCResult:
     step_size: np.ndarray  # (chains,)
     num_steps_mean: np.ndarray  # (chains,)
     divergences: np.ndarray  # (chains,)
+    depth_saturation: np.ndarray  # (chains,) share of draws that hit max_tree_depth
     diagnostics: dict[str, Any]
     config: MCMCConfig
     seed: int
@@ -166,6 +167,8 @@ class MCMCResult:
             "accept_prob": self.accept_prob.tolist(),
             "step_size": self.step_size.tolist(),
             "num_steps_mean": self.num_steps_mean.tolist(),
+            "max_tree_depth": int(self.config.max_tree_depth),
+            "tree_depth_saturation": self.depth_saturation.tolist(),
             "divergences": self.divergences.astype(int).tolist(),
             "diagnostics": self.diagnostics,
             **({"warning": w} if (w := convergence_warning(self.diagnostics)) else {}),
@@ -357,12 +360,13 @@ def run_chain(chain: int, *, data: dict[str, np.ndarray], cfg: MCMCConfig, seed:
     pi, c, rho = jax.lax.map(summarise, samples, batch_size=50)
     return chain_summary(np.asarray(pi), np.asarray(c), np.asarray(rho),
                          np.exp(np.asarray(samples["log_beta"])),
-                         np.exp(np.asarray(samples["log_alpha"])), extra, monitored)
+                         np.exp(np.asarray(samples["log_alpha"])), extra, monitored,
+                         cfg.max_tree_depth)
 
 
 def chain_summary(pi: np.ndarray, c: np.ndarray, rho: np.ndarray, beta: np.ndarray,
                   alpha: np.ndarray, extra: dict[str, Any],
-                  monitored: np.ndarray) -> dict[str, np.ndarray]:
+                  monitored: np.ndarray, max_tree_depth: int) -> dict[str, np.ndarray]:
     """What one chain returns to :func:`fit`, from its draws (draws first) of the policy,
     c, reward, beta and alpha and numpyro's extra fields; the same for both charts."""
     mi = monitored
@@ -376,6 +380,8 @@ def chain_summary(pi: np.ndarray, c: np.ndarray, rho: np.ndarray, beta: np.ndarr
         "accept_prob": np.asarray(extra["accept_prob"]).mean(),
         "step_size": np.asarray(extra["adapt_state.step_size"])[-1],
         "num_steps_mean": np.asarray(extra["num_steps"]).mean(),
+        # draws whose trajectory stopped at the tree-depth limit, not at a U-turn
+        "depth_saturation": np.mean(np.asarray(extra["num_steps"]) >= 2 ** max_tree_depth - 1),
         "divergences": np.asarray(extra["diverging"]).sum(),
     }
 
@@ -442,7 +448,19 @@ def convergence_warning(diagnostics: dict[str, Any]) -> str | None:
             f"{diagnostics.get('policy_rhat_max', float('nan')):.3g} (want <= {RHAT_OK}), "
             f"ESS min {diagnostics.get('policy_ess_min', float('nan')):.3g} (want >= {ESS_OK:g}) "
             f"over states visited >= {MONITOR_MIN_VISITS} times; the posterior means are "
-            f"those of where the chains are (README, 'What mixes and what does not')")
+            f"those of where the chains are (README, 'What mixes and what does not')"
+            + _depth_hint(diagnostics))
+
+
+def _depth_hint(diagnostics: dict[str, Any]) -> str:
+    """Stan's advice when most trajectories were cut at the tree-depth limit."""
+    sat, depth = diagnostics.get("tree_depth_saturation"), diagnostics.get("max_tree_depth")
+    if not sat or depth is None or max(sat) < 0.5 or depth >= MAX_TREE_DEPTH:
+        return ""
+    deeper = min(depth + 2, MAX_TREE_DEPTH)
+    return (f"; {max(sat):.0%} of draws hit the tree depth limit {depth}, so longer "
+            f"trajectories may mix better: --max-tree-depth {deeper} (infer.mcmc.max_tree_depth),"
+            f" about {2 ** (deeper - depth)}x the time")
 
 
 def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: int = 2,
@@ -485,6 +503,8 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
     c_trace = np.stack([r["c"] for r in results])
     ptrace = np.stack([r["policy_trace"] for r in results])
     diag = convergence(ptrace, c_trace, data["N"][mon[:, 0], mon[:, 1], mon[:, 2]])
+    diag["max_tree_depth"] = cfg.max_tree_depth
+    diag["tree_depth_saturation"] = [float(r["depth_saturation"]) for r in results]
     return MCMCResult(
         policy=policy_mean,
         policy_mean=policy_mean,
@@ -500,6 +520,7 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
         step_size=np.array([r["step_size"] for r in results]),
         num_steps_mean=np.array([r["num_steps_mean"] for r in results]),
         divergences=np.array([r["divergences"] for r in results]),
+        depth_saturation=np.array([r["depth_saturation"] for r in results]),
         diagnostics=diag,
         config=cfg,
         seed=seed,
