@@ -39,13 +39,8 @@ from scipy.linalg import solve_banded
 from scipy.special import digamma, gammaln
 
 from mergeirl.mdp import MDP
+from mergeirl.model import log_policy, log_softmax
 from mergeirl.solve import as_sparse, solve_exact_batch
-
-
-def _log_softmax(z: np.ndarray) -> np.ndarray:
-    """log softmax over the last axis (scipy's logsumexp costs 3x more at these sizes)."""
-    z = z - z.max(axis=-1, keepdims=True)
-    return z - np.log(np.exp(z).sum(axis=-1, keepdims=True))
 
 
 @dataclass(frozen=True)
@@ -91,7 +86,7 @@ class Target:
 
     # -- pieces -----------------------------------------------------------------------------
     def rewards(self, L: np.ndarray) -> np.ndarray:
-        return np.exp(_log_softmax(L))
+        return np.exp(log_softmax(L))
 
     def solve(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Optimal Q (M, S, A) and greedy policy (M, S) of each task's reward."""
@@ -104,7 +99,7 @@ class Target:
         rho = self.rewards(L)
         Q, _ = self.solve(rho)
         c = np.exp(log_c)
-        return np.exp(_log_softmax(c[:, None, None] * Q)), c, rho
+        return np.exp(log_policy(Q, c)), c, rho
 
     def _adjoint(self, pol: np.ndarray, w: np.ndarray) -> np.ndarray:
         """u with ``(I - gamma P_pol)^T u = w`` (banded solve)."""
@@ -135,7 +130,7 @@ class Target:
                 and np.all(alpha > 0) and np.isfinite(beta)):
             return -np.inf, np.zeros(lay.size)
         Q, pol = self.solve(rho)
-        logpi = _log_softmax(c[:, None, None] * Q)
+        logpi = log_policy(Q, c)
         resid = self.weight[:, None, None] * (self.N - self.Ns * np.exp(logpi))
         loglik = float(np.sum(self.weight * np.sum(self.N * logpi, axis=(1, 2))))
         GQ = c[:, None, None] * resid
