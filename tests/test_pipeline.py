@@ -94,6 +94,7 @@ def test_file_and_overrides(tmp_path):
     ('[infer.lw]\nproposal = "magic"\n', "infer.lw.proposal"),
     ('[infer.mcmc]\nworkers = "many"\n', "infer.mcmc.workers"),
     ("[infer.mcmc]\nmax_tree_depth = 0\n", "infer.mcmc.max_tree_depth"),
+    ("[infer.mcmc]\nmax_tree_depth = 16\n", "infer.mcmc.max_tree_depth"),
 ])
 def test_bad_config_names_the_key(tmp_path, text, key):
     p = tmp_path / "bad.toml"

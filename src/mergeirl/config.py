@@ -179,6 +179,11 @@ def _validate(cfg: dict[str, Any]) -> None:
                       ("report.dpi", cfg["report"]["dpi"])):
         if val < 1:
             raise InputError(f"{name}: must be at least 1, got {val}")
+    from mergeirl.inference.mcmc import MAX_TREE_DEPTH
+
+    if inf["mcmc"]["max_tree_depth"] > MAX_TREE_DEPTH:
+        raise InputError(f"infer.mcmc.max_tree_depth: must be at most {MAX_TREE_DEPTH}, "
+                         f"got {inf['mcmc']['max_tree_depth']}")
     if inf["mcmc"]["warmup"] < 0:
         raise InputError(f"infer.mcmc.warmup: must be at least 0, got {inf['mcmc']['warmup']}")
     for name, val in (("sections.atom", sec["atom"]), ("sections.epsilon", sec["epsilon"]),

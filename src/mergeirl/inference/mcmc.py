@@ -140,7 +140,6 @@ class MCMCResult:
     step_size: np.ndarray  # (chains,)
     num_steps_mean: np.ndarray  # (chains,)
     divergences: np.ndarray  # (chains,)
-    depth_saturation: np.ndarray  # (chains,) share of draws that hit max_tree_depth
     diagnostics: dict[str, Any]
     config: MCMCConfig
     seed: int
@@ -168,7 +167,7 @@ class MCMCResult:
             "step_size": self.step_size.tolist(),
             "num_steps_mean": self.num_steps_mean.tolist(),
             "max_tree_depth": int(self.config.max_tree_depth),
-            "tree_depth_saturation": self.depth_saturation.tolist(),
+            "tree_depth_saturation": self.diagnostics["tree_depth_saturation"],
             "divergences": self.divergences.astype(int).tolist(),
             "diagnostics": self.diagnostics,
             **({"warning": w} if (w := convergence_warning(self.diagnostics)) else {}),
@@ -520,7 +519,6 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
         step_size=np.array([r["step_size"] for r in results]),
         num_steps_mean=np.array([r["num_steps_mean"] for r in results]),
         divergences=np.array([r["divergences"] for r in results]),
-        depth_saturation=np.array([r["depth_saturation"] for r in results]),
         diagnostics=diag,
         config=cfg,
         seed=seed,
