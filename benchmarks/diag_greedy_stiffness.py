@@ -23,7 +23,10 @@ Prints one JSON object (about 1.5 minutes).  On the bench's simulated thesis-siz
   tenth of a standard deviation, with the largest gradients at sticky states.
 
 So no fixed metric (diagonal or dense) suits the whole posterior: NUTS must take the step
-size of the stiffest greedy configuration it meets (the ~0.005 of ``bench_mcmc.py``).
+size of the stiffest greedy configuration it meets (the ~0.005 of ``bench_mcmc.py``).  That
+is not, though, what keeps the chains from mixing: a soft Bellman max, with no greedy
+switches, mixes no better (``diag_face_patterns.py``, which also shows what the chains
+disagree on).
 """
 
 from __future__ import annotations

@@ -129,6 +129,12 @@ def test_fit_recovers_policy_and_is_reproducible():
     np.testing.assert_array_equal(sat == 1.0, a.num_steps_mean == 31)
     # the summary warns exactly when the monitored entries have not converged
     assert ("warning" in a.summary()) == (a.diagnostics["converged"] is False)
+    # the face pattern: per chain and draw, how many rewards sit below FACE_RHO
+    assert a.face_trace.shape == (2, 40, N.shape[0])
+    M, S, A = N.shape
+    assert ((a.face_trace >= 0) & (a.face_trace <= S * A)).all()
+    assert len(a.diagnostics["face_count_rhat"]) == M
+    np.testing.assert_allclose(a.diagnostics["face_count_mean"], a.face_trace.mean(axis=(0, 1)))
 
 
 def test_convergence_diagnostics_detect_stuck_chains():
@@ -150,9 +156,32 @@ def test_convergence_diagnostics_detect_stuck_chains():
     assert "4x" in msg and "\n" not in msg
     d.update(tree_depth_saturation=[0.2, 0.3])
     assert "tree depth" not in mcmc.convergence_warning(d)
+    # chains in different face patterns: the warning says so
+    d.update(face_count_rhat=[1.02, 1.96, None])
+    msg = mcmc.convergence_warning(d)
+    assert "rewards at the simplex face (R-hat of that count up to 1.96)" in msg
+    d.update(face_count_rhat=[1.02, 1.04])
+    assert "simplex face" not in mcmc.convergence_warning(d)
     # one chain: R-hat undefined, convergence not judged, no warning
     one = mcmc.convergence(good[:1], rng.normal(size=(1, 300, 2)))
     assert one["converged"] is None and mcmc.convergence_warning(one) is None
+
+
+def test_face_pattern_rhat_separates_chains_that_disagree():
+    rng = np.random.default_rng(2)
+    agree = rng.poisson(600, size=(2, 200, 3)).astype(float)
+    d = mcmc.face_pattern(agree)
+    assert max(d["face_count_rhat"]) < 1.05
+    np.testing.assert_allclose(d["face_count_mean"], agree.mean(axis=(0, 1)))
+    apart = agree.copy()
+    apart[1] += 100  # chain 1 holds 100 more rewards at the face in every task (4 sd)
+    assert min(mcmc.face_pattern(apart)["face_count_rhat"]) > 1.5
+    # counts that never move: R-hat 1 when the chains agree, infinite when they do not
+    flat = np.full((2, 50, 2), 7.0)
+    assert mcmc.face_pattern(flat)["face_count_rhat"] == [1.0, 1.0]
+    flat[1, :, 1] = 8.0
+    assert mcmc.face_pattern(flat)["face_count_rhat"] == [1.0, float("inf")]
+    assert mcmc.face_pattern(agree[:1])["face_count_rhat"] == [None, None, None]
 
 
 def test_monitored_entries_are_states_visited_often():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tomllib
 
+import numpy as np
 import pytest
 
 from mergeirl.cli import main as cli_main
@@ -211,6 +212,11 @@ def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_pa
     ev = json.loads((run / "evaluation.json").read_text())
     h = ev["heldout"]
     assert ev["method"] == "mcmc"
+    diag = json.loads((run / "summary.json").read_text())["diagnostics"]
+    n_sections = len(json.loads((run / "sections.json").read_text())["bounds"])
+    assert len(diag["face_count_rhat"]) == len(diag["face_count_mean"]) == n_sections
+    with np.load(run / "posterior.npz") as f:
+        assert f["face_trace"].shape[2] == n_sections
     assert h["model"] > h["uniform"] and h["model"] > h["pooled"]
     assert (h["truth"] - h["model"]) / abs(h["truth"]) < 0.02
     assert ev["truth"]["policy_error"]["model"] < ev["truth"]["policy_error"]["pooled"]

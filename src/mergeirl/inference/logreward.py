@@ -115,6 +115,21 @@ class Target:
         return solve_banded((b, b), ab, w, check_finite=False)
 
     # -- the density ------------------------------------------------------------------------
+    def likelihood(self, rho: np.ndarray, c: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(log-likelihood, d/d rho (M, S, A), d/dc (M,))`` of rewards ``rho`` and ``c``
+        (module doc): the only place the Bellman equation enters the density."""
+        Q, pol = self.solve(rho)
+        logpi = log_policy(Q, c)
+        resid = self.weight[:, None, None] * (self.N - self.Ns * np.exp(logpi))
+        loglik = float(np.sum(self.weight * np.sum(self.N * logpi, axis=(1, 2))))
+        GQ = c[:, None, None] * resid
+        d_rho = GQ.copy()
+        S = self.layout.S
+        for m in range(self.layout.M):
+            w = GQ[m].reshape(-1) @ self.T_flat  # T^T G_Q
+            d_rho[m, np.arange(S), pol[m]] += self.gamma * self._adjoint(pol[m], w)
+        return loglik, d_rho, np.sum(resid * Q, axis=(1, 2))
+
     def value_and_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``(log posterior, gradient)`` at a flat point, up to a constant; ``-inf`` off support."""
         x = np.asarray(x, dtype=np.float64)
@@ -129,16 +144,7 @@ class Target:
         if not (np.all(np.isfinite(rho)) and np.all(np.isfinite(eL)) and np.all(np.isfinite(c))
                 and np.all(alpha > 0) and np.isfinite(beta)):
             return -np.inf, np.zeros(lay.size)
-        Q, pol = self.solve(rho)
-        logpi = log_policy(Q, c)
-        resid = self.weight[:, None, None] * (self.N - self.Ns * np.exp(logpi))
-        loglik = float(np.sum(self.weight * np.sum(self.N * logpi, axis=(1, 2))))
-        GQ = c[:, None, None] * resid
-        d_rho = GQ.copy()
-        S = lay.S
-        for m in range(lay.M):
-            w = GQ[m].reshape(-1) @ self.T_flat  # T^T G_Q
-            d_rho[m, np.arange(S), pol[m]] += self.gamma * self._adjoint(pol[m], w)
+        loglik, d_rho, d_c = self.likelihood(rho, c)
         d_L = rho * (d_rho - np.sum(rho * d_rho, axis=2, keepdims=True))
         a = alpha[None, :, None]
         prior_L = float(np.sum(a * L - eL - gammaln(a)))
@@ -146,7 +152,7 @@ class Target:
         d_log_alpha = (alpha * np.sum(L - digamma(a), axis=(0, 2))
                        + 1.0 - self.eta_alpha * alpha)
         prior_c = float(np.sum(log_beta - beta * c + log_c))
-        d_log_c = np.sum(resid * Q, axis=(1, 2)) * c - beta * c + 1.0
+        d_log_c = d_c * c - beta * c + 1.0
         hyper = (float(np.sum(np.log(self.eta_alpha) - self.eta_alpha * alpha + log_alpha))
                  + np.log(self.eta_beta) - self.eta_beta * beta + log_beta)
         d_log_beta = lay.M - beta * float(np.sum(c)) + 1.0 - self.eta_beta * beta

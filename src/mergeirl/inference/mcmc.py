@@ -57,15 +57,17 @@ has none of these singularities and comes much closer (43-48% of monitored entri
 R-hat <= 1.05 instead of 0.1-0.2%, c R-hat 1.5-3.8 instead of 2.5-70, seeds agreeing on c
 to 1%), but
 its chains still mix slowly, and not because of c or alpha: with either pinned the policy
-entries mix no better (``benchmarks/diag_logreward_blocks.py``).  The slow directions come
-from the Bellman max: under greedy action ``a`` a state's value carries its own reward with
-gain ``1 / (1 - gamma T(s|s,a))``, and with ``gamma = 0.99`` and sticky states (self-loops
-up to 0.999) that gain differs between a state's actions by up to 100x.  So the curvature
-of the log posterior changes by up to that factor squared whenever a greedy action
-switches, which happens every few leapfrog steps; a dense Fisher metric fitted at one point
-fails a few steps away (``benchmarks/diag_greedy_stiffness.py``), and NUTS must take the step
-size of the stiffest configuration it meets.  Longer trajectories (``max_tree_depth``) help,
-at a cost linear in the number of steps.  Treat the R-hat/ESS in ``summary.json`` as the
+entries mix no better (``benchmarks/diag_logreward_blocks.py``).  Nor because of the
+Bellman max: it makes the curvature jump whenever a greedy action switches at a sticky
+state (``benchmarks/diag_greedy_stiffness.py``), but a soft (log-sum-exp) max, whose log
+density is smooth, mixes no better (``benchmarks/diag_face_patterns.py``).  What the chains
+disagree on is which rewards sit at the face ``rho ~ 0`` of their simplex: to make an
+action rare the likelihood can push its reward onto the face, where the action's
+probability is left to the next states' values, so the posterior is a mixture over such
+face patterns and moving between them is a coordinated move of many rewards.  The number
+of rewards below :data:`FACE_RHO` per task and draw (``face_trace``; its R-hat in the
+diagnostics) tracks this.  Longer trajectories (``max_tree_depth``) help, at a cost linear
+in the number of steps.  Treat the R-hat/ESS in ``summary.json`` as the
 honest verdict on a run.
 
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS and its
@@ -94,6 +96,9 @@ CHARTS = ("rewards", "logits")
 # A run has converged when every monitored entry has split R-hat <= RHAT_OK and ESS >= ESS_OK.
 RHAT_OK = 1.05
 ESS_OK = 100.0
+# A reward below this sits at the face of its Dirichlet simplex.  How many do, per draw, is
+# the slow variable of the log-reward chains (README; benchmarks/diag_face_patterns.py).
+FACE_RHO = 1e-3
 # 2^15 - 1 leapfrog steps (~50 s) a draw is already far past any useful run.
 MAX_TREE_DEPTH = 15
 
@@ -135,6 +140,7 @@ class MCMCResult:
     beta_trace: np.ndarray  # (chains, draws)
     alpha_mean: np.ndarray  # (S,)
     policy_trace: np.ndarray  # (chains, draws, K) monitored policy entries
+    face_trace: np.ndarray  # (chains, draws, M) rewards below FACE_RHO per task
     monitored: np.ndarray  # (K, 3) task, state, action of each monitored entry
     accept_prob: np.ndarray  # (chains,)
     step_size: np.ndarray  # (chains,)
@@ -376,6 +382,7 @@ def chain_summary(pi: np.ndarray, c: np.ndarray, rho: np.ndarray, beta: np.ndarr
         "beta": beta,
         "alpha_mean": alpha.mean(axis=0),
         "policy_trace": pi[:, mi[:, 0], mi[:, 1], mi[:, 2]].astype(np.float32),
+        "face_count": (rho < FACE_RHO).sum(axis=(2, 3)).astype(np.float64),
         "accept_prob": np.asarray(extra["accept_prob"]).mean(),
         "step_size": np.asarray(extra["adapt_state.step_size"])[-1],
         "num_steps_mean": np.asarray(extra["num_steps"]).mean(),
@@ -439,6 +446,30 @@ def convergence(policy_trace: np.ndarray, c_trace: np.ndarray,
     return out
 
 
+def face_pattern(face_trace: np.ndarray) -> dict[str, Any]:
+    """Per task, the mean number of rewards at the simplex face (``rho < FACE_RHO``) and its
+    split R-hat, from ``face_trace`` (chains, draws, M).
+
+    The prior's Dirichlet(alpha ~ 0.1) puts much of its mass near the faces, and an action
+    whose reward is at the face is left to the continuation values, so the posterior is a
+    mixture over which rewards sit there; chains that disagree on this disagree on the
+    policy too (README, "What mixes and what does not").  R-hat is None with one chain.
+    """
+    from numpyro.diagnostics import split_gelman_rubin
+
+    ft = np.asarray(face_trace, dtype=np.float64)
+    rhat: list[float | None] = [None] * ft.shape[2]
+    if ft.shape[0] >= 2:
+        # a count that never moves in any chain has no spread to compare: R-hat 1 if the
+        # chains agree on it, infinite if they do not
+        r = np.asarray(split_gelman_rubin(ft))
+        same = np.ptp(ft.reshape(-1, ft.shape[2]), axis=0) == 0
+        rhat = [1.0 if same[m] else float(r[m]) if np.isfinite(r[m]) else float("inf")
+                for m in range(ft.shape[2])]
+    return {"face_rho": FACE_RHO, "face_count_mean": ft.mean(axis=(0, 1)).tolist(),
+            "face_count_chain_means": ft.mean(axis=1).tolist(), "face_count_rhat": rhat}
+
+
 def convergence_warning(diagnostics: dict[str, Any]) -> str | None:
     """The one-line warning for a run whose monitored policy entries have not converged."""
     if diagnostics.get("converged") is not False:
@@ -448,7 +479,16 @@ def convergence_warning(diagnostics: dict[str, Any]) -> str | None:
             f"ESS min {diagnostics.get('policy_ess_min', float('nan')):.3g} (want >= {ESS_OK:g}) "
             f"over states visited >= {MONITOR_MIN_VISITS} times; the posterior means are "
             f"those of where the chains are (README, 'What mixes and what does not')"
-            + _depth_hint(diagnostics))
+            + _face_hint(diagnostics) + _depth_hint(diagnostics))
+
+
+def _face_hint(diagnostics: dict[str, Any]) -> str:
+    """Say so when the chains sit in different face patterns (:func:`face_pattern`)."""
+    rhat = [r for r in diagnostics.get("face_count_rhat") or [] if r is not None]
+    if not rhat or max(rhat) <= 1.1:
+        return ""
+    return (f"; the chains hold different numbers of rewards at the simplex face "
+            f"(R-hat of that count up to {max(rhat):.3g})")
 
 
 def _depth_hint(diagnostics: dict[str, Any]) -> str:
@@ -502,6 +542,8 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
     c_trace = np.stack([r["c"] for r in results])
     ptrace = np.stack([r["policy_trace"] for r in results])
     diag = convergence(ptrace, c_trace, data["N"][mon[:, 0], mon[:, 1], mon[:, 2]])
+    face_trace = np.stack([r["face_count"] for r in results])
+    diag.update(face_pattern(face_trace))
     diag["max_tree_depth"] = cfg.max_tree_depth
     diag["tree_depth_saturation"] = [float(r["depth_saturation"]) for r in results]
     return MCMCResult(
@@ -514,6 +556,7 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, *, seed: int = 0, chains: i
         beta_trace=np.stack([r["beta"] for r in results]),
         alpha_mean=np.stack([r["alpha_mean"] for r in results]).mean(axis=0),
         policy_trace=ptrace,
+        face_trace=face_trace,
         monitored=mon,
         accept_prob=np.array([r["accept_prob"] for r in results]),
         step_size=np.array([r["step_size"] for r in results]),
@@ -632,7 +675,8 @@ def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, chart: str = "r
              policy=res.policy, policy_mean=res.policy_mean, c_mean=res.c_mean,
              bounds=bounds, policy_chains=res.policy_chains, c_trace=res.c_trace,
              beta_trace=res.beta_trace, alpha_mean=res.alpha_mean,
-             policy_trace=res.policy_trace, monitored=res.monitored, counts=N)
+             policy_trace=res.policy_trace, face_trace=res.face_trace,
+             monitored=res.monitored, counts=N)
     summary["config"] = {"seed": seed, "chains": chains, "chart": chart, "warmup": warmup,
                          "draws": draws, "max_tree_depth": max_tree_depth,
                          "divide": divide, **{k: v for k, v in options.items()}}
