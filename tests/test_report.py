@@ -60,6 +60,8 @@ def synthetic_run(path: Path, *, seed: int = 0, n_vehicles: int = 40, frames: in
                 "c_mean": np.ones(M), "bounds": b}
         if chains:
             post["policy_chains"] = rng.dirichlet(np.ones(A), size=(4, M, S))
+            post["c_trace"] = rng.gamma(5.0, size=(4, 30, M))
+            post["face_trace"] = rng.poisson(500, size=(4, 30, M)).astype(float)
         io.save_npz(path / "posterior.npz", **post)
         io.write_json(path / "summary.json", {
             "method": "mcmc", "samples": 1600, "seed": 0, "ess": 350.0, "max_weight": None,
@@ -95,12 +97,12 @@ def test_report_is_self_contained_with_every_figure(tmp_path):
     html = out.read_text()
     assert not EXTERNAL_RESOURCE.search(html)
     for name in ("fig3_4_road_profile", "fig4_8_rewards", "fig4_10_policies", "fig4_11_merge_policy",
-                 "fig4_12_runs", "fig5_1_counts"):
+                 "fig4_12_runs", "fig5_1_counts", "mcmc_traces"):
         png = tmp_path / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     images = _images(html)
     beside = {p.read_bytes() for p in tmp_path.glob("*.png")}
-    assert len(images) == len(beside) >= 7
+    assert len(images) == len(beside) >= 8
     assert set(images) == beside  # the page embeds exactly the PNGs saved beside it
     # tables: Table 3.1 has the raw sections, 3.2 the final ones, the evaluation its numbers
     assert "Table 3.1" in html and "67.5" in html and "Table 3.2" in html
@@ -128,6 +130,7 @@ def test_report_without_chains_says_so(tmp_path):
     synthetic_run(tmp_path, chains=False)
     html = report_run(tmp_path, dpi=40, progress=False).read_text()
     assert "no independent runs to compare" in html
+    assert not (tmp_path / "mcmc_traces.png").exists()  # no chains, no traces
     # extra posteriors count as independent runs
     rng = np.random.default_rng(1)
     io.save_npz(tmp_path / "posterior_seed1.npz", policy=rng.dirichlet(np.ones(7), size=(3, 154)))

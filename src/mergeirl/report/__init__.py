@@ -226,6 +226,15 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
     # -- diagnostics and evaluation ---------------------------------------------------------------
     if summary:
         body = _diagnostics(summary)
+        traces = _chain_traces(post, summary, len(bounds))
+        if traces:
+            body += fig(F.chain_traces(traces, names), "mcmc_traces", "MCMC traces",
+                        "Every chain's draws of c and, where recorded, of the number of rewards "
+                        "at the face of their simplex (rho < "
+                        f"{(summary.get('diagnostics') or {}).get('face_rho', 1e-3):g}), per "
+                        "section, with split R-hat.  Chains that mix overlap; chains at "
+                        "different levels have not converged (README, 'What mixes and what "
+                        "does not').")
     else:
         body = H.note("No summary.json: run `mergeirl infer`.")
     blocks.append(("diagnostics", "Inference diagnostics", body))
@@ -273,6 +282,21 @@ def _section_tables(sections: dict[str, Any], bounds: np.ndarray) -> str:
     if isinstance(adjust, dict) and adjust.get("rule"):
         params = ", ".join(f"{k} = {v}" for k, v in adjust.items() if k != "rule")
         out += f"<p>Adjustment rule ({H.esc(params)}): {H.esc(adjust['rule'])}.</p>"
+    return out
+
+
+def _chain_traces(post: dict[str, np.ndarray] | None, summary: dict[str, Any],
+                  n_sections: int) -> list[tuple[str, np.ndarray, Any]]:
+    """The MCMC traces the report draws (c, and the face count where the run has it)."""
+    if post is None or "c_trace" not in post:
+        return []
+    diag = summary.get("diagnostics") or {}
+    out = []
+    for key, label, rhat in (("c_trace", "c", diag.get("c_rhat")),
+                             ("face_trace", "rewards at the face", diag.get("face_count_rhat"))):
+        tr = post.get(key)
+        if tr is not None and tr.ndim == 3 and tr.shape[2] == n_sections and tr.shape[1] > 0:
+            out.append((label, tr, rhat if isinstance(rhat, list) else None))
     return out
 
 

@@ -189,6 +189,33 @@ def runs_side_by_side(runs: Sequence[tuple[str, np.ndarray]], bounds: np.ndarray
     return fig
 
 
+def chain_traces(traces: Sequence[tuple[str, np.ndarray, Sequence[float | None] | None]],
+                 names: Sequence[str]) -> Figure:
+    """MCMC traces, one row per quantity and one column per section: every chain's draws
+    (``trace`` is chains x draws x sections), with the split R-hat of that section in the
+    panel title where ``rhat`` gives it.  Chains that mix overlap; chains that do not sit
+    at different levels."""
+    rows, M = len(traces), len(names)
+    fig = Figure(figsize=(max(6.0, 3.2 * M), 2.0 * rows + 0.7))
+    axes = fig.subplots(rows, M, squeeze=False)
+    for i, (label, trace, rhat) in enumerate(traces):
+        trace = np.asarray(trace, dtype=np.float64)
+        for m in range(M):
+            ax = axes[i, m]
+            for k in range(trace.shape[0]):
+                ax.plot(trace[k, :, m], lw=0.7, label=f"chain {k}")
+            r = None if rhat is None or m >= len(rhat) else rhat[m]
+            ax.set_title(f"{names[m].replace(chr(10), ' ')}: {label}"
+                         + ("" if r is None else f"  (R-hat {r:.3g})"), fontsize=7)
+            ax.tick_params(labelsize=6)
+            if i == rows - 1:
+                ax.set_xlabel("draw", fontsize=7)
+    axes[0, 0].legend(fontsize=6, loc="best")
+    fig.suptitle("MCMC chains after warm-up", fontsize=9)
+    fig.subplots_adjust(left=0.07, right=0.99, top=0.86, bottom=0.12, wspace=0.25, hspace=0.55)
+    return fig
+
+
 def counts_log(N: np.ndarray, names: Sequence[str], ss: StateSpace) -> Figure:
     """Fig 5.1: state-action counts of each section on a log scale (index s * A + a); zero
     counts leave gaps, as in the thesis."""
