@@ -205,7 +205,7 @@ def chain_traces(traces: Sequence[tuple[str, np.ndarray, Sequence[float | None] 
             for k in range(trace.shape[0]):
                 ax.plot(trace[k, :, m], lw=0.7, label=f"chain {k}")
             r = None if rhat is None or m >= len(rhat) else rhat[m]
-            ax.set_title(f"{names[m].replace(chr(10), ' ')}: {label}"
+            ax.set_title(f"{names[m].splitlines()[0]}: {label}"
                          + ("" if r is None else f"  (R-hat {r:.3g})"), fontsize=7)
             ax.tick_params(labelsize=6)
             if i == rows - 1:
