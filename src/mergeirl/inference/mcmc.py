@@ -450,10 +450,12 @@ def face_pattern(face_trace: np.ndarray) -> dict[str, Any]:
     """Per task, the mean number of rewards at the simplex face (``rho < FACE_RHO``) and its
     split R-hat, from ``face_trace`` (chains, draws, M).
 
-    The prior's Dirichlet(alpha ~ 0.1) puts much of its mass near the faces, and an action
-    whose reward is at the face is left to the continuation values, so the posterior is a
-    mixture over which rewards sit there; chains that disagree on this disagree on the
-    policy too (README, "What mixes and what does not").  R-hat is None with one chain.
+    To make an action rare the likelihood can push its reward onto the face (and the
+    prior's alpha < 1 pulls toward it too); there the action's probability is left to the
+    next states' values, so the posterior is a mixture over which rewards sit at the face,
+    and chains that disagree on this disagree on the policy too (README, "What mixes and
+    what does not").  R-hat is None with one chain, and infinite when the chains never move
+    but hold different counts (null in ``summary.json``).
     """
     from numpyro.diagnostics import split_gelman_rubin
 
@@ -641,8 +643,8 @@ def mcmc_run(run: Path | str, *, seed: int = 0, chains: int = 2, chart: str = "r
     """``mergeirl infer RUN --method mcmc``: fit, compare numbers of sections, write files.
 
     Writes ``posterior.npz`` (``reward_mean``, ``policy`` = ``policy_mean`` (E[pi]),
-    ``c_mean``, ``policy_chains``, traces of c, beta and monitored policy entries) and
-    ``summary.json`` (with ``diagnostics`` and ``model_comparison``).
+    ``c_mean``, ``policy_chains``, traces of c, beta, monitored policy entries and face
+    counts) and ``summary.json`` (with ``diagnostics`` and ``model_comparison``).
     """
     from mergeirl import runfolder as rf
     from mergeirl.io import save_npz, write_json
