@@ -73,19 +73,6 @@ class SoftTarget(Target):
     - gamma u . H / c^2`` (H the policy's entropy per state).
     """
 
-    def _band(self, weights: np.ndarray, transpose: bool) -> np.ndarray:
-        """Banded ``I - gamma P`` (or its transpose), ``P[s, s'] = sum_a w[s, a] T[s, a, s']``."""
-        S, b, Ts = self.layout.S, self.band, self.Ts
-        rows = np.arange(S)[:, None, None]
-        if transpose:
-            flat = (b + Ts.nxt - rows) * S + rows
-        else:
-            flat = (b + rows - Ts.nxt) * S + Ts.nxt
-        ab = np.bincount(flat.ravel(), weights=-self.gamma * (weights[:, :, None] * Ts.prob).ravel(),
-                         minlength=(2 * b + 1) * S).reshape(2 * b + 1, S)
-        ab[b] += 1.0
-        return ab
-
     def soft_solve(self, rho: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         M, S, A = rho.shape
         V = getattr(self, "_V", None)
@@ -101,9 +88,9 @@ class SoftTarget(Target):
                 r = v - (zmax + np.log(np.exp(z - zmax[:, None]).sum(axis=1))) / c[m]
                 if np.max(np.abs(r)) < 1e-10 * max(1.0, np.max(np.abs(v))):
                     break
-                pi = np.exp(log_softmax(z))
-                v = v - solve_banded((self.band, self.band), self._band(pi, False), r,
-                                     check_finite=False)
+                ab = self.banded(self.Ts.nxt, np.exp(log_softmax(z))[:, :, None] * self.Ts.prob,
+                                 transpose=False)
+                v = v - solve_banded((self.band, self.band), ab, r, check_finite=False)
             else:
                 raise FloatingPointError("soft Bellman Newton did not converge")
             V[m] = v
@@ -125,8 +112,9 @@ class SoftTarget(Target):
         d_rho = GQ.copy()
         d_c = np.empty(self.layout.M)
         for m in range(self.layout.M):
-            u = solve_banded((self.band, self.band), self._band(pi[m], True),
-                             GQ[m].reshape(-1) @ self.T_flat, check_finite=False)
+            ab = self.banded(self.Ts.nxt, pi[m][:, :, None] * self.Ts.prob, transpose=True)
+            u = solve_banded((self.band, self.band), ab, GQ[m].reshape(-1) @ self.T_flat,
+                             check_finite=False)
             d_rho[m] += self.gamma * pi[m] * u[:, None]
             H = -np.sum(pi[m] * logpi[m], axis=1)
             d_c[m] = np.sum(resid[m] * Q[m]) - self.gamma * np.dot(u, H) / c[m] ** 2
@@ -206,28 +194,17 @@ def variant_target(variant: str, N: np.ndarray, mdp: object) -> Target:
 def run_chain(args: tuple) -> dict:
     """One chain of the shipped sampler's NUTS on a variant (same start, settings, seeds)."""
     variant, chain, seed, depth, warmup, draws, data = args
-    from mergeirl.inference.logreward import numpyro_potential
-    from mergeirl.inference.mcmc import MCMCConfig, _jax, chain_seed
+    from mergeirl.inference.logreward import sample
+    from mergeirl.inference.mcmc import MCMCConfig
 
-    jax = _jax()
-    import jax.numpy as jnp
-    from numpyro.infer import MCMC, NUTS
-
-    cfg = MCMCConfig()
     target = variant_target(variant, data["N"], data["mdp"])
-    mc = MCMC(NUTS(potential_fn=numpyro_potential(target), max_tree_depth=depth,
-                   target_accept_prob=cfg.target_accept),
-              num_warmup=warmup, num_samples=draws, progress_bar=False)
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(chain, 1)))
-    x0 = target.start(rng, jitter=cfg.init_jitter, c_factor=cfg.init_c_factor)
+    cfg = MCMCConfig(warmup=warmup, draws=draws, max_tree_depth=depth)
     t0 = time.perf_counter()
-    mc.run(jax.random.PRNGKey(chain_seed(seed, chain)), init_params={"x": jnp.asarray(x0)},
-           extra_fields=("adapt_state.step_size",))
-    xs = np.asarray(mc.get_samples()["x"])
+    xs, extra = sample(target, cfg=cfg, seed=seed, chain=chain)
+    seconds = time.perf_counter() - t0
     pis, cs, rhos = zip(*(target.policy(x) for x in xs), strict=True)
-    return {"pi": np.stack(pis), "c": np.stack(cs), "rho": np.stack(rhos),
-            "seconds": time.perf_counter() - t0,
-            "step": float(np.asarray(mc.get_extra_fields()["adapt_state.step_size"])[-1])}
+    return {"pi": np.stack(pis), "c": np.stack(cs), "rho": np.stack(rhos), "seconds": seconds,
+            "step": float(extra["adapt_state.step_size"][-1])}
 
 
 def face_summary(rho: np.ndarray, mon: np.ndarray) -> dict:

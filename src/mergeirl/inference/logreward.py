@@ -101,18 +101,25 @@ class Target:
         c = np.exp(log_c)
         return np.exp(log_policy(Q, c)), c, rho
 
-    def _adjoint(self, pol: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """u with ``(I - gamma P_pol)^T u = w`` (banded solve)."""
-        S, b, Ts = self.layout.S, self.band, self.Ts
-        rows = np.arange(S)
-        # (I - gamma P)^T[i, j] = delta_ij - gamma P[j, i] sits at ab[b + i - j, j]; the
-        # padding slots of SparseT carry (s, 0.0) and add nothing.
-        nxt, prob = Ts.nxt[rows, pol], Ts.prob[rows, pol]  # (S, width)
-        flat = ((b + nxt - rows[:, None]) * S + rows[:, None]).ravel()
-        ab = np.bincount(flat, weights=-self.gamma * prob.ravel(),
+    def banded(self, nxt: np.ndarray, prob: np.ndarray, transpose: bool) -> np.ndarray:
+        """``I - gamma P`` (or its transpose) in :func:`scipy.linalg.solve_banded`'s layout,
+        for ``P[s, nxt[s, ...]] += prob[s, ...]`` (next states and probabilities per state,
+        any trailing shape: one action's ``(S, width)`` or every action's, weighted)."""
+        S, b = self.layout.S, self.band
+        rows = np.arange(S).reshape((S,) + (1,) * (nxt.ndim - 1))
+        # (I - gamma P)[i, j] sits at ab[b + i - j, j]; the padding slots of SparseT carry
+        # (s, 0.0) and add nothing.
+        flat = (b + nxt - rows) * S + rows if transpose else (b + rows - nxt) * S + nxt
+        ab = np.bincount(flat.ravel(), weights=-self.gamma * prob.ravel(),
                          minlength=(2 * b + 1) * S).reshape(2 * b + 1, S)
         ab[b] += 1.0
-        return solve_banded((b, b), ab, w, check_finite=False)
+        return ab
+
+    def _adjoint(self, pol: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """u with ``(I - gamma P_pol)^T u = w`` (banded solve)."""
+        rows = np.arange(self.layout.S)
+        ab = self.banded(self.Ts.nxt[rows, pol], self.Ts.prob[rows, pol], transpose=True)
+        return solve_banded((self.band, self.band), ab, w, check_finite=False)
 
     # -- the density ------------------------------------------------------------------------
     def likelihood(self, rho: np.ndarray, c: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -210,18 +217,17 @@ def numpyro_potential(target: Target):  # type: ignore[no-untyped-def]
     return lambda params: potential_x(params["x"])
 
 
-def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitored: np.ndarray,
-              mdp: MDP, progress: bool = False) -> dict[str, np.ndarray]:
-    """One NUTS chain over the log-reward coordinates; the same outputs as
-    :func:`mergeirl.inference.mcmc.run_chain`."""
-    from mergeirl.inference.mcmc import _jax, chain_seed, chain_summary
+def sample(target: Target, *, cfg: Any, seed: int, chain: int,
+           progress: bool = False) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One NUTS chain over ``target``'s flat coordinates from its seeded :meth:`Target.start`
+    (settings from ``cfg``, a :class:`mergeirl.inference.mcmc.MCMCConfig`): the draws (draws,
+    size) and numpyro's extra fields.  Depends only on (seed, chain)."""
+    from mergeirl.inference.mcmc import _jax, chain_seed
 
     jax = _jax()
     import jax.numpy as jnp
     from numpyro.infer import MCMC, NUTS
 
-    target = Target(data["N"], data["weight"], mdp, eta_alpha=cfg.eta_alpha,
-                    eta_beta=cfg.eta_beta)
     kernel = NUTS(potential_fn=numpyro_potential(target), max_tree_depth=cfg.max_tree_depth,
                   target_accept_prob=cfg.target_accept, dense_mass=False)
     mc = MCMC(kernel, num_warmup=cfg.warmup, num_samples=cfg.draws, num_chains=1,
@@ -230,8 +236,19 @@ def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitore
     x0 = target.start(rng, jitter=cfg.init_jitter, c_factor=cfg.init_c_factor)
     mc.run(jax.random.PRNGKey(chain_seed(seed, chain)), init_params={"x": jnp.asarray(x0)},
            extra_fields=("accept_prob", "diverging", "num_steps", "adapt_state.step_size"))
-    xs = np.asarray(mc.get_samples()["x"])
-    extra = mc.get_extra_fields()
+    extra = {k: np.asarray(v) for k, v in mc.get_extra_fields().items()}
+    return np.asarray(mc.get_samples()["x"]), extra
+
+
+def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitored: np.ndarray,
+              mdp: MDP, progress: bool = False) -> dict[str, np.ndarray]:
+    """One NUTS chain over the log-reward coordinates; the same outputs as
+    :func:`mergeirl.inference.mcmc.run_chain`."""
+    from mergeirl.inference.mcmc import chain_summary
+
+    target = Target(data["N"], data["weight"], mdp, eta_alpha=cfg.eta_alpha,
+                    eta_beta=cfg.eta_beta)
+    xs, extra = sample(target, cfg=cfg, seed=seed, chain=chain, progress=progress)
     lay = target.layout
     pis, cs, rhos, log_alpha, log_beta = [], [], [], [], []
     for x in xs:

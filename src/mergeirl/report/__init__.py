@@ -228,10 +228,12 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
         body = _diagnostics(summary)
         traces = _chain_traces(post, summary, len(bounds))
         if traces:
+            from mergeirl.inference.mcmc import FACE_RHO
+
+            face_rho = (summary.get("diagnostics") or {}).get("face_rho", FACE_RHO)
             body += fig(F.chain_traces(traces, names), "mcmc_traces", "MCMC traces",
                         "Every chain's draws of c and, where recorded, of the number of rewards "
-                        "at the face of their simplex (rho < "
-                        f"{(summary.get('diagnostics') or {}).get('face_rho', 1e-3):g}), per "
+                        f"at the face of their simplex (rho < {face_rho:g}), per "
                         "section, with split R-hat.  Chains that mix overlap; chains at "
                         "different levels have not converged (README, 'What mixes and what "
                         "does not').")
