@@ -56,7 +56,8 @@ def synthetic_data(T: np.ndarray, n_tasks: int, n_traj: int, length: int, seed: 
 def reference_per_sample(T: np.ndarray, N: np.ndarray, n_traj: np.ndarray, n: int, seed: int
                          ) -> tuple[float, int]:
     """Seconds per sample of the straightforward loop (Figs 4.4-4.6 as written)."""
-    from mergeirl import model, solve
+    from mergeirl import solve
+    from mergeirl.inference.thesis import model
 
     prior = model.Prior()
     rng = np.random.default_rng(seed)

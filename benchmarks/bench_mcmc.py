@@ -62,15 +62,24 @@ def main() -> int:
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--draws", type=int, default=150)
-    from mergeirl.inference.mcmc import CHARTS
+    from mergeirl.inference.options import CHARTS
 
     ap.add_argument("--chart", choices=CHARTS, default="rewards",
-                    help="the NUTS chart (mergeirl.inference.mcmc.CHARTS)")
+                    help="the NUTS chart (mergeirl.inference.options.CHARTS)")
     ap.add_argument("--max-tree-depth", type=int, default=7)
     ap.add_argument("--workers", type=int, default=2, help="chains in parallel processes")
     args = ap.parse_args()
     from mergeirl.evaluate import empirical_policy
-    from mergeirl.inference import lw, mcmc
+    from mergeirl.inference import lw
+    from mergeirl.inference.compare import compare_sections
+    from mergeirl.inference.thesis import mcmc
+
+    def compare(traj, mdp):
+        """The infer stage's model comparison (1 chain, 60 + 30 draws, the bench's chart)."""
+        def fit_policy(Nk, nk):
+            return mcmc.fit(Nk, nk, mdp, chains=1, warmup=60, draws=30, chart=args.chart,
+                            compare=False, progress=False).policy_mean
+        return compare_sections(traj, mdp, fit_policy)
 
     out: dict = {"command": " ".join(["benchmarks/bench_mcmc.py", *sys.argv[1:]])}
     kw = dict(chains=args.chains, warmup=args.warmup, draws=args.draws, progress=False,
@@ -90,8 +99,8 @@ def main() -> int:
                 "seconds": time.perf_counter() - t0,
                 "hellinger_to_truth": weighted_hellinger(res.policy_mean, truth["policies"], N),
                 "diagnostics": res.diagnostics,
-                "accept_prob": res.accept_prob.tolist(), "step_size": res.step_size.tolist(),
-                "num_steps_mean": res.num_steps_mean.tolist(), "c_mean": res.c_mean.tolist(),
+                "accept_prob": res.sampler["accept_prob"], "step_size": res.sampler["step_size"],
+                "num_steps_mean": res.sampler["num_steps_mean"], "c_mean": res.c_mean.tolist(),
             }
         out["empirical_hellinger_to_truth"] = weighted_hellinger(
             empirical_policy(N, smoothing=0.0 + 1e-9), truth["policies"], N)
@@ -111,12 +120,10 @@ def main() -> int:
                          "hellinger_to_truth_policy": weighted_hellinger(r.policy, truth["policies"], N),
                          "hellinger_to_truth_policy_mean": weighted_hellinger(r.policy_mean, truth["policies"], N)}
         t0 = time.perf_counter()
-        out["model_comparison_three"] = mcmc.compare_sections(traj, mdp, progress=False,
-                                                              chart=args.chart)
+        out["model_comparison_three"] = compare(traj, mdp)
         out["model_comparison_three"]["seconds"] = time.perf_counter() - t0
         traj1, mdp1, _, _, _ = prepare(tmp, "single", 0, True)
-        out["model_comparison_single"] = mcmc.compare_sections(traj1, mdp1, progress=False,
-                                                               chart=args.chart)
+        out["model_comparison_single"] = compare(traj1, mdp1)
     print(json.dumps(out, indent=2, default=float))
     return 0
 

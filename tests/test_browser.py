@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from mergeirl.report import report_run
-from test_report import synthetic_run
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
@@ -27,12 +26,12 @@ def _screenshot(html, png, profile, height=4000):
     assert png.exists(), f"no screenshot (exit {proc.returncode}): {proc.stderr[-2000:]}"
 
 
-def test_screenshot_shows_the_figures(tmp_path):
+def test_screenshot_shows_the_figures(tmp_path, make_synthetic_run):
     from matplotlib.image import imread
 
     run = tmp_path / "run"
     run.mkdir()
-    synthetic_run(run)
+    make_synthetic_run(run)
     html = report_run(run, progress=False)
     png = tmp_path / "shot.png"
     _screenshot(html, png, tmp_path / "profile")

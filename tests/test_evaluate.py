@@ -14,7 +14,6 @@ from mergeirl.cli import main as cli_main
 from mergeirl.errors import InputError
 from mergeirl.io import write_json
 from mergeirl.tasks import task_counts
-from test_report import synthetic_run
 
 
 def _df(y, s, a, vehicle=None):
@@ -104,8 +103,8 @@ class _Recorder:
                                summary=lambda: {"method": method, "samples": 1})
 
 
-def test_evaluate_run_refits_on_training_vehicles_only(tmp_path, monkeypatch):
-    made = synthetic_run(tmp_path, n_vehicles=60, frames=150)
+def test_evaluate_run_refits_on_training_vehicles_only(tmp_path, make_synthetic_run, monkeypatch):
+    made = make_synthetic_run(tmp_path, n_vehicles=60, frames=150)
     truth_file = tmp_path / "truth.json"
     write_json(truth_file, {"bounds": made["truth"]["bounds"], "policies": made["truth"]["policies"]})
     rec = _Recorder()
@@ -136,19 +135,19 @@ def test_evaluate_run_refits_on_training_vehicles_only(tmp_path, monkeypatch):
                                                       made["truth"]["bounds"])["steps"]
 
 
-def test_evaluate_without_truth(tmp_path, monkeypatch):
-    synthetic_run(tmp_path)
+def test_evaluate_without_truth(tmp_path, make_synthetic_run, monkeypatch):
+    make_synthetic_run(tmp_path)
     monkeypatch.setattr(ev, "_default_fitter", _Recorder())
     out = ev.evaluate_run(tmp_path, progress=False)
     assert out["truth"] is None and "truth" not in out["heldout"]
 
 
-def test_evaluate_run_finds_sections_on_training_vehicles_only(tmp_path, monkeypatch):
+def test_evaluate_run_finds_sections_on_training_vehicles_only(tmp_path, make_synthetic_run, monkeypatch):
     """Held-out vehicles must not choose the sections they are scored on."""
     from mergeirl.io import write_parquet
     from mergeirl.sections import find_bounds, sections_run
 
-    made = synthetic_run(tmp_path, n_vehicles=60, frames=150)
+    made = make_synthetic_run(tmp_path, n_vehicles=60, frames=150)
     sections_run(tmp_path)  # split-merge, the thesis's method
     config = json.loads((tmp_path / "sections.json").read_text())["config"]
     run_bounds = json.loads((tmp_path / "sections.json").read_text())["bounds"]
@@ -195,8 +194,8 @@ def test_load_truth_rejects_bad_files(tmp_path):
     ["evaluate", "RUN", "--method", "magic"],
     ["evaluate", "EMPTY"],
 ])
-def test_evaluate_command_bad_arguments(tmp_path, capsys, argv):
-    synthetic_run(tmp_path, n_vehicles=4, frames=10)
+def test_evaluate_command_bad_arguments(tmp_path, make_synthetic_run, capsys, argv):
+    make_synthetic_run(tmp_path, n_vehicles=4, frames=10)
     (tmp_path / "empty").mkdir()
     argv = [str(tmp_path) if a == "RUN" else str(tmp_path / "empty") if a == "EMPTY" else a
             for a in argv]
@@ -208,8 +207,8 @@ def test_evaluate_command_bad_arguments(tmp_path, capsys, argv):
 
 
 
-def test_evaluate_command_keep_sections(tmp_path, monkeypatch, capsys):
-    synthetic_run(tmp_path, n_vehicles=30, frames=80)
+def test_evaluate_command_keep_sections(tmp_path, make_synthetic_run, monkeypatch, capsys):
+    make_synthetic_run(tmp_path, n_vehicles=30, frames=80)
     monkeypatch.setattr(ev, "_default_fitter", _Recorder())
     assert cli_main(["evaluate", str(tmp_path), "--keep-sections", "--quiet"]) == 0
     saved = json.loads((tmp_path / "evaluation.json").read_text())

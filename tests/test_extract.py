@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mergeirl import ngsim, runfolder
+from mergeirl import ngsim, runfolder, simulate
 from mergeirl.cli import main
 from mergeirl.errors import InputError
 from mergeirl.statespace import thesis
@@ -41,7 +41,6 @@ def ngsim_file(tmp_path: Path) -> Path:
 
 
 def test_extract_run_writes_the_run_folder(tmp_path: Path, ngsim_file: Path) -> None:
-    pytest.importorskip("mergeirl.dynamics")
     run = tmp_path / "run"
     s = extract_run_small(ngsim_file, run)
     for name in (runfolder.TRAJECTORIES, runfolder.MDP_NPZ, runfolder.MDP_JSON,
@@ -91,7 +90,6 @@ def extract_run_small(path: Path, run: Path, **kw) -> dict:
 
 
 def test_transition_model_is_seeded(tmp_path: Path, ngsim_file: Path) -> None:
-    pytest.importorskip("mergeirl.dynamics")
     extract_run_small(ngsim_file, tmp_path / "a")
     extract_run_small(ngsim_file, tmp_path / "b")
     np.testing.assert_array_equal(runfolder.load_mdp(tmp_path / "a").T,
@@ -99,7 +97,6 @@ def test_transition_model_is_seeded(tmp_path: Path, ngsim_file: Path) -> None:
 
 
 def test_fine_statespace_and_lane_option(tmp_path: Path, ngsim_file: Path) -> None:
-    pytest.importorskip("mergeirl.dynamics")
     s = extract_run_small(ngsim_file, tmp_path / "fine", statespace="fine")
     assert len(s["frames_per_state"]) == 187
     assert runfolder.load_mdp(tmp_path / "fine").T.shape == (187, 7, 187)
@@ -108,7 +105,6 @@ def test_fine_statespace_and_lane_option(tmp_path: Path, ngsim_file: Path) -> No
 
 
 def test_statespace_from_toml(tmp_path: Path, ngsim_file: Path) -> None:
-    pytest.importorskip("mergeirl.dynamics")
     toml = tmp_path / "coarse.toml"
     toml.write_text("[statespace]\ngap_edges = [0.0, 50.0, 100.0]\n")
     run = tmp_path / "run"
@@ -122,7 +118,6 @@ def test_statespace_from_toml(tmp_path: Path, ngsim_file: Path) -> None:
 
 def test_cli_prints_summary_and_path(tmp_path: Path, ngsim_file: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("mergeirl.dynamics")
     run = tmp_path / "run"
     code = main(["extract", str(ngsim_file), "--run", str(run), "--samples", "20", "--seed", "1",
                  "--no-progress"])
@@ -166,7 +161,6 @@ def test_no_leader_anywhere_is_an_input_error(tmp_path: Path) -> None:
 
 
 def test_extract_gives_back_the_simulators_states_and_actions(tmp_path: Path) -> None:
-    simulate = pytest.importorskip("mergeirl.simulate")
     from mergeirl.extract import extract_run
 
     paths = simulate.simulate_to_dir(tmp_path / "sim", seed=5, n_vehicles=40)

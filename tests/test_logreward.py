@@ -1,4 +1,4 @@
-"""Tests of the log-Gamma reward chart for NUTS (mergeirl.inference.logreward)."""
+"""Tests of the log-Gamma reward chart for NUTS (mergeirl.inference.thesis.logreward)."""
 
 from __future__ import annotations
 
@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mergeirl.inference import logreward, mcmc
-from test_mcmc import tiny_counts, tiny_mdp
+from helpers import tiny_counts, tiny_mdp
+from mergeirl.inference.options import CHARTS
+from mergeirl.inference.thesis import logreward, mcmc
 
 
 def _target(N, mdp, weight=None):
     w = np.ones(N.shape[0]) if weight is None else weight
-    return logreward.Target(N, w, mdp, eta_alpha=10.0, eta_beta=5.0)
+    return logreward.Target(N, w, mdp.T, mdp.gamma, eta_alpha=10.0, eta_beta=5.0)
 
 
 def _point(t, rng):
@@ -78,7 +79,7 @@ def test_off_support_points_have_no_density():
     assert lp == -np.inf and not g.any()
 
 
-@pytest.mark.parametrize("chart", mcmc.CHARTS)
+@pytest.mark.parametrize("chart", CHARTS)
 def test_both_charts_fit_and_are_reproducible(chart):
     mdp = tiny_mdp()
     N, pi = tiny_counts(mdp, n=6000)

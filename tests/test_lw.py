@@ -18,12 +18,13 @@ import pytest
 from scipy import stats
 from scipy.special import logsumexp
 
-from mergeirl import cli, model, solve
+from mergeirl import cli, solve
 from mergeirl.dynamics import transition_model
 from mergeirl.errors import InputError
 from mergeirl.inference import checkpoint as ckpt
-from mergeirl.inference import lw
+from mergeirl.inference import infer_run, lw
 from mergeirl.inference.proposals import data_proposal, effective_counts
+from mergeirl.inference.thesis import model
 from mergeirl.io import save_npz, write_json, write_parquet
 from mergeirl.runfolder import POSTERIOR_NPZ, SUMMARY_JSON, TRAJECTORY_COLUMNS
 from mergeirl.statespace import StateSpace
@@ -446,9 +447,9 @@ def test_cli_writes_posterior_and_summary(ss: StateSpace, T: np.ndarray, tmp_pat
         assert f["policy"].shape == (2, S, A) and f["c_mean"].shape == (2,)
     s2 = json.loads((run2 / SUMMARY_JSON).read_text())
     assert s2["proposal"] == "data" and s2["divide"] is False and len(s2["n_traj"]) == 2
-    assert s2["options"]["proposal"] == "data" and s2["prior"]["eta_alpha"] == 2.0
+    assert s2["settings"]["proposal"] == "data" and s2["prior"]["eta_alpha"] == 2.0
     # the recorded options are fit's keywords: a later stage can refit with them
-    again = quiet_fit(*counts(df, S, A, s2["bounds"]), T, **s2["options"])
+    again = quiet_fit(*counts(df, S, A, s2["bounds"]), T, **s2["settings"])
     with np.load(run2 / POSTERIOR_NPZ) as f:
         assert np.array_equal(again.policy, f["policy"])
     assert cli.main(["infer", str(run2), "--method", "lw", "--samples", "10", "--eta-beta", "-1",
@@ -459,9 +460,10 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert cli.main(["infer", str(tmp_path / "nope"), "--method", "lw"]) == 2
     err = capsys.readouterr().err
     assert "run folder not found" in err and len(err.strip().splitlines()) == 1
-    with pytest.raises(SystemExit) as exc:
-        cli.main(["infer", str(tmp_path), "--method", "lw", "--samples", "0"])
-    assert exc.value.code == 2
+    # a bad value is refused before anything runs, naming the flag
+    assert cli.main(["infer", str(tmp_path), "--method", "lw", "--samples", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--samples" in err and "at least 1" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
@@ -496,7 +498,7 @@ def test_killed_run_resumes_to_the_same_numbers(ss: StateSpace, T: np.ndarray,
     assert ck.exists() and not (run / POSTERIOR_NPZ).exists()
     rc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
     assert rc.returncode == 0, rc.stderr
-    lw.lw_run(ref_run, samples=K, block_size=B, seed=7, progress=False)
+    infer_run(ref_run, method="lw", samples=K, block_size=B, seed=7, progress=False)
     s = json.loads((run / SUMMARY_JSON).read_text())
     assert s["resumed_from_block"] >= 3
     with np.load(run / POSTERIOR_NPZ) as a, np.load(ref_run / POSTERIOR_NPZ) as b:
@@ -507,12 +509,12 @@ def test_killed_run_resumes_to_the_same_numbers(ss: StateSpace, T: np.ndarray,
 
 def test_low_ess_warning_is_given_once(ss: StateSpace, T: np.ndarray, tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
-    """lw_run warns Python callers once (no stderr copy); the command prints one line."""
+    """infer_run warns Python callers once (no stderr copy); the command prints one line."""
     run = write_run(tmp_path / "whole", ss, T, simulate(T, 10, 30, seed=4), bounds=None)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        summary = lw.lw_run(run, samples=300, seed=0, divide=False, block_size=100,
-                            progress=False)
+        summary = infer_run(run, method="lw", samples=300, seed=0, divide=False,
+                            block_size=100, progress=False)
     low = [w for w in caught if issubclass(w.category, lw.LowESSWarning)]
     assert summary["ess"] < lw.ESS_WARN and len(low) == 1
     assert capsys.readouterr().err.count("effective sample size") == 0

@@ -1,50 +1,22 @@
-"""Tests of the NUTS sampler in policy-logit coordinates (mergeirl.inference.mcmc)."""
+"""Tests of the thesis's posterior under NUTS (mergeirl.inference.thesis.mcmc), its policy-logit
+chart (mergeirl.inference.thesis.logits) and the diagnostics (mergeirl.inference.diagnostics)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mergeirl.inference import mcmc
+from helpers import tiny_counts, tiny_mdp
+from mergeirl.inference import diagnostics as dg
+from mergeirl.inference.options import MAX_TREE_DEPTH, MCMCOptions
+from mergeirl.inference.thesis import logits, mcmc
 from mergeirl.mdp import MDP
 from mergeirl.solve import softmax_policy, value_iteration
-from mergeirl.statespace import StateSpace
-
-
-def tiny_mdp(seed: int = 0) -> MDP:
-    """A 3 x 3-state, 7-action MDP with a banded random transition model."""
-    ss = StateSpace(np.array([0.0, 40.0]), np.array([-5.0, 5.0]),
-                    np.array([-9.0, -4.8, -0.6, 0.6, 4.8, 9.0]), gap_range=(-14, 100),
-                    relvel_range=(-20, 20))
-    rng = np.random.default_rng(seed)
-    S, A = ss.n_states, ss.n_actions
-    T = rng.random((S, A, S)) * (np.abs(np.arange(S)[:, None] - np.arange(S)[None]) <= 3)[:, None]
-    T += 5 * np.eye(S)[:, None, :]
-    T /= T.sum(axis=2, keepdims=True)
-    return MDP(T=T, statespace=ss)
-
-
-def tiny_counts(mdp: MDP, seed: int = 1, n: int = 3000, M: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    S, A = mdp.n_states, mdp.n_actions
-    pis = []
-    for _ in range(M):
-        R = rng.dirichlet(np.full(A, 0.5), size=S)
-        _, Q, _ = value_iteration(mdp.T, R, mdp.gamma, eps=1e-6)
-        pis.append(softmax_policy(Q, 5.0))
-    pi = np.array(pis)
-    N = np.zeros((M, S, A))
-    for m in range(M):
-        ns = rng.multinomial(n, np.full(S, 1 / S))
-        for s in range(S):
-            N[m, s] = rng.multinomial(ns[s], pi[m, s])
-    return N, pi
 
 
 def _target(mdp: MDP, N: np.ndarray):
-    cfg = mcmc.MCMCConfig()
-    data = mcmc._prepare(N, np.ones(N.shape[0]), mdp, cfg)
-    return data, mcmc._build_target(data, exact_jacobian=True)
+    data = mcmc.prepare(N, np.ones(N.shape[0]), mdp, MCMCOptions())
+    return data, logits.target(data, exact_jacobian=True)
 
 
 def _random_params(rng: np.random.Generator, M: int, S: int, A: int) -> dict[str, np.ndarray]:
@@ -126,7 +98,7 @@ def test_fit_recovers_policy_and_is_reproducible():
     # share of draws cut at 2^5 - 1 leapfrog steps: all of them exactly when the mean is 31
     sat = np.asarray(a.summary()["tree_depth_saturation"])
     assert a.summary()["max_tree_depth"] == 5 and ((sat >= 0) & (sat <= 1)).all()
-    np.testing.assert_array_equal(sat == 1.0, a.num_steps_mean == 31)
+    np.testing.assert_array_equal(sat == 1.0, np.asarray(a.sampler["num_steps_mean"]) == 31)
     # the summary warns exactly when the monitored entries have not converged
     assert ("warning" in a.summary()) == (a.diagnostics["converged"] is False)
     # the face pattern: per chain and draw, how many rewards sit below FACE_RHO
@@ -140,55 +112,55 @@ def test_fit_recovers_policy_and_is_reproducible():
 def test_convergence_diagnostics_detect_stuck_chains():
     rng = np.random.default_rng(0)
     good = rng.normal(size=(4, 300, 5))
-    d = mcmc.convergence(good, rng.normal(size=(4, 300, 2)))
+    d = dg.convergence(good, rng.normal(size=(4, 300, 2)))
     assert d["policy_rhat_max"] < 1.05 and d["policy_ess_min"] > 300
-    assert d["converged"] is True and mcmc.convergence_warning(d) is None
+    assert d["converged"] is True and dg.convergence_warning(d) is None
     bad = good + np.arange(4)[:, None, None]
-    d = mcmc.convergence(bad, rng.normal(size=(4, 300, 2)))
+    d = dg.convergence(bad, rng.normal(size=(4, 300, 2)))
     assert d["policy_rhat_max"] > 1.5 and d["converged"] is False
-    msg = mcmc.convergence_warning(d)
+    msg = dg.convergence_warning(d)
     assert msg.startswith("mcmc chains have not converged") and "\n" not in msg
     assert "tree depth" not in msg
     # trajectories cut at the depth limit: the warning says how to lengthen them
     d.update(max_tree_depth=5, tree_depth_saturation=[0.2, 0.9])
-    msg = mcmc.convergence_warning(d)
+    msg = dg.convergence_warning(d)
     assert "90% of draws hit the tree depth limit 5" in msg and "--max-tree-depth 7" in msg
     assert "4x" in msg and "\n" not in msg
     d.update(tree_depth_saturation=[0.2, 0.3])
-    assert "tree depth" not in mcmc.convergence_warning(d)
+    assert "tree depth" not in dg.convergence_warning(d)
     # chains in different face patterns: the warning says so
     d.update(face_count_rhat=[1.02, 1.96, None])
-    msg = mcmc.convergence_warning(d)
+    msg = dg.convergence_warning(d)
     assert "rewards at the simplex face (R-hat of that count up to 1.96)" in msg
     d.update(face_count_rhat=[1.02, 1.04])
-    assert "simplex face" not in mcmc.convergence_warning(d)
+    assert "simplex face" not in dg.convergence_warning(d)
     # one chain: R-hat undefined, convergence not judged, no warning
-    one = mcmc.convergence(good[:1], rng.normal(size=(1, 300, 2)))
-    assert one["converged"] is None and mcmc.convergence_warning(one) is None
+    one = dg.convergence(good[:1], rng.normal(size=(1, 300, 2)))
+    assert one["converged"] is None and dg.convergence_warning(one) is None
 
 
 def test_face_pattern_rhat_separates_chains_that_disagree():
     rng = np.random.default_rng(2)
     agree = rng.poisson(600, size=(2, 200, 3)).astype(float)
-    d = mcmc.face_pattern(agree)
+    d = dg.face_pattern(agree)
     assert max(d["face_count_rhat"]) < 1.05
     np.testing.assert_allclose(d["face_count_mean"], agree.mean(axis=(0, 1)))
     apart = agree.copy()
     apart[1] += 100  # chain 1 holds 100 more rewards at the face in every task (4 sd)
-    assert min(mcmc.face_pattern(apart)["face_count_rhat"]) > 1.5
+    assert min(dg.face_pattern(apart)["face_count_rhat"]) > 1.5
     # counts that never move: R-hat 1 when the chains agree, infinite when they do not
     flat = np.full((2, 50, 2), 7.0)
-    assert mcmc.face_pattern(flat)["face_count_rhat"] == [1.0, 1.0]
+    assert dg.face_pattern(flat)["face_count_rhat"] == [1.0, 1.0]
     flat[1, :, 1] = 8.0
-    assert mcmc.face_pattern(flat)["face_count_rhat"] == [1.0, float("inf")]
-    assert mcmc.face_pattern(agree[:1])["face_count_rhat"] == [None, None, None]
+    assert dg.face_pattern(flat)["face_count_rhat"] == [1.0, float("inf")]
+    assert dg.face_pattern(agree[:1])["face_count_rhat"] == [None, None, None]
 
 
 def test_monitored_entries_are_states_visited_often():
     N = np.zeros((2, 4, 3))
     N[0, 1] = [50, 50, 0]
     N[1, 3] = [10, 0, 0]
-    mon = mcmc.monitored_entries(N, min_visits=100)
+    mon = dg.monitored_entries(N, min_visits=100)
     assert mon.tolist() == [[0, 1, 0], [0, 1, 1], [0, 1, 2]]
 
 
@@ -201,6 +173,6 @@ def test_bad_settings_are_input_errors():
         mcmc.fit(N, np.ones(2), mdp, chains=0)
     with pytest.raises(InputError):
         mcmc.fit(N[:, :3], np.ones(2), mdp)
-    for depth in (0, mcmc.MAX_TREE_DEPTH + 1):
+    for depth in (0, MAX_TREE_DEPTH + 1):
         with pytest.raises(InputError, match="max_tree_depth"):
             mcmc.fit(N, np.ones(2), mdp, max_tree_depth=depth, progress=False)

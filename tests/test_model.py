@@ -7,7 +7,8 @@ import pytest
 from scipy import stats
 from scipy.special import logsumexp
 
-from mergeirl import model, solve
+from mergeirl import solve
+from mergeirl.inference.thesis import model
 
 
 def test_prior_checks() -> None:

@@ -36,26 +36,36 @@ def test_defaults_are_the_thesis_values():
 
 
 def test_defaults_match_the_stage_functions():
-    """The config repeats the stages' own defaults (a change in one must show up here)."""
+    """The config's defaults are the stages' own: each table is its stage's options record
+    (one source), and each stage function takes every key of its table as an override of
+    that record, repeating none of the defaults (a change in one shows up everywhere)."""
+    import dataclasses
     import inspect
 
+    from mergeirl.config import RECORDS
     from mergeirl.evaluate import evaluate_run
     from mergeirl.extract import extract_run
-    from mergeirl.inference import lw, mcmc
+    from mergeirl.inference.options import InferOptions
+    from mergeirl.report import report_run
     from mergeirl.sections import sections_run
 
     cfg = load_config()
-    checks = [(extract_run, stage_options(cfg, "extract")),
-              (sections_run, stage_options(cfg, "sections")),
-              (lw.lw_run, infer_options(cfg, "lw")[1]),
-              (mcmc.fit, infer_options(cfg, "mcmc")[1]),
-              (mcmc.mcmc_run, infer_options(cfg, "mcmc")[1]),
-              (evaluate_run, {k: v for k, v in stage_options(cfg, "evaluate").items()})]
-    for fn, options in checks:
+    for table, record in RECORDS.items():
+        assert cfg[table] == record().to_table() == DEFAULTS[table], table
+    checks = [(extract_run, "extract"), (sections_run, "sections"), (evaluate_run, "evaluate"),
+              (report_run, "report")]
+    for fn, table in checks:
         params = inspect.signature(fn).parameters
-        for key, value in options.items():
-            assert key in params, f"{fn.__name__} has no option {key}"
-            assert params[key].default == value, f"{fn.__name__}({key}=...)"
+        assert params["options"].default is None, fn.__name__
+        assert any(p.kind is p.VAR_KEYWORD for p in params.values()), fn.__name__
+        fields = {f.name for f in dataclasses.fields(RECORDS[table])}
+        for key, value in stage_options(cfg, table).items():
+            assert key in fields, f"{fn.__name__} has no option {key}"
+            assert key not in params, f"{fn.__name__}({key}=...) repeats a default"
+            assert getattr(RECORDS[table](), key) == value, f"{table}.{key}"
+    for method in ("lw", "mcmc"):
+        opts = infer_options(cfg, method)[1]
+        assert opts == {"seed": 0, **getattr(InferOptions(), method).to_dict()}
 
 
 def test_file_and_overrides(tmp_path):

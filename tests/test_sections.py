@@ -36,6 +36,7 @@ from mergeirl.sections import (
     segment,
     split_merge,
 )
+from mergeirl.simulate import simulate
 from mergeirl.statespace import thesis
 from mergeirl.tasks import check_bounds
 
@@ -538,7 +539,6 @@ def test_command_errors_are_one_line_exit_2(tmp_path, capsys, argv):
 
 @pytest.fixture(scope="module")
 def simulated():
-    simulate = pytest.importorskip("mergeirl.simulate").simulate
     cache = {}
 
     def frames(sections=(0.0, 440.0, 840.0, 1200.0), single_policy=False, seed=0):

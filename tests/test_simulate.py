@@ -236,15 +236,15 @@ def test_finer_state_space_is_exact_too(tmp_path: Path) -> None:
 
 
 def test_bad_seed_and_size() -> None:
-    with pytest.raises(InputError, match="--seed"):
+    with pytest.raises(InputError, match="^seed:"):
         simulate(seed=-1, n_vehicles=10)
-    with pytest.raises(InputError, match="--vehicles"):
+    with pytest.raises(InputError, match="^n_vehicles:"):
         simulate(seed=0, n_vehicles=1)
 
 
 @pytest.mark.parametrize("bad", ["0,300,200", "5", "a,b", "0,,10", "0,inf"])
 def test_bad_sections(bad: str) -> None:
-    with pytest.raises(InputError, match="--sections"):
+    with pytest.raises(InputError, match="^sections:"):
         parse_sections(bad)
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from mergeirl import solve
 from mergeirl.dynamics import transition_model
-from mergeirl.model import sample_log_dirichlet
+from mergeirl.inference.thesis.model import sample_log_dirichlet
 from mergeirl.statespace import thesis
 
 GAMMA = 0.99

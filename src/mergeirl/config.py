@@ -1,23 +1,28 @@
 """The run configuration: one TOML file whose every default is the thesis's.
 
-Tables (each optional in a user's file; a missing key takes its default):
+Tables (each optional in a user's file; a missing key takes its default), one per stage,
+each the TOML form of that stage's options record (:mod:`mergeirl.options`), the single
+source of its defaults, its command-line flags and its validation:
 
-* ``[extract]`` -- reading NGSIM and building the MDP (Ch. 2): lane 6 of I-80, the thesis's
-  state space, 1000 samples per (state, action) for the transition model (Fig 2.5),
-  discount 0.99.
-* ``[sections]`` -- split-and-merge clustering (Ch. 3): atoms of 2.5 ft, epsilon 0.2,
-  delta 0.32.
-* ``[infer]`` -- the method (``mcmc``, NUTS over log-Gamma rewards, by default; ``lw`` the
-  thesis's likelihood weighting) and the seed, with one sub-table per method,
-  ``[infer.lw]`` (500,000 prior samples, likelihood divided by N_m: Figs 4.4-4.6) and
-  ``[infer.mcmc]``.
-* ``[evaluate]`` -- the held-out split (a fifth of the vehicles, seeded) and an optional
-  ``truth`` file (a simulator's ``truth.json``).
-* ``[report]`` -- figure resolution.
+* ``[extract]`` -- :class:`~mergeirl.extract.ExtractOptions`: reading NGSIM and building
+  the MDP (Ch. 2): lane 6 of I-80, the thesis's state space, 1000 samples per (state,
+  action) for the transition model (Fig 2.5), discount 0.99.
+* ``[sections]`` -- :class:`~mergeirl.sections.SectionsOptions`: split-and-merge
+  clustering (Ch. 3): atoms of 2.5 ft, epsilon 0.2, delta 0.32.
+* ``[infer]`` -- :class:`~mergeirl.inference.options.InferOptions`: the method (``mcmc``,
+  NUTS over log-Gamma rewards, by default; ``lw`` the thesis's likelihood weighting) and the
+  seed, with one sub-table per method, ``[infer.lw]`` (500,000 prior samples, likelihood
+  divided by N_m: Figs 4.4-4.6) and ``[infer.mcmc]``.
+* ``[evaluate]`` -- :class:`~mergeirl.evaluate.EvaluateOptions`: the held-out split (a
+  fifth of the vehicles, seeded) and an optional ``truth`` file (a simulator's
+  ``truth.json``).
+* ``[report]`` -- :class:`~mergeirl.report.ReportOptions`: figure resolution.
 
 TOML has no null: ``"auto"`` (``sections.min_support``, ``workers``) and ``""``
-(``scheduler``, ``truth``) mean "not set", passed to the stages as None.  :func:`load_config` validates every key and type and names the offending key
-in its error; :func:`write_config` writes the resolved config (a tiny TOML writer that
+(``scheduler``, ``truth``) mean "not set", passed to the stages as None.
+:func:`load_config` validates every key, type and range through the records, naming the
+offending key (``sections.epsilon``) in its error, so a configuration that loads also
+runs; :func:`write_config` writes the resolved config (a tiny TOML writer that
 :mod:`tomllib` reads back).
 """
 
@@ -28,186 +33,54 @@ import json
 import math
 import tomllib
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from mergeirl.errors import InputError
+from mergeirl.evaluate import EvaluateOptions
+from mergeirl.extract import ExtractOptions
+from mergeirl.inference.options import METHODS, InferOptions
 from mergeirl.io import write_text
+from mergeirl.options import Options, option
+from mergeirl.report import ReportOptions
+from mergeirl.sections import SectionsOptions
 
-# The thesis's defaults.  The type of each default is the type a user's value must have
-# (an int is accepted where a float is expected).
-DEFAULTS: dict[str, Any] = {
-    "extract": {
-        "lane": 6,
-        "location": "i-80",
-        "statespace": "thesis",
-        "default_length": 14.0,
-        "n_samples": 1000,
-        "seed": 0,
-        "gamma": 0.99,
-    },
-    "sections": {
-        "method": "splitmerge",
-        "atom": 2.5,
-        "epsilon": 0.2,
-        "delta": 0.32,
-        "min_length_ft": 50.0,
-        "min_support": "auto",
-        "test_level": 0.05,
-        "n_draws": 200,
-        "into": "closest",
-        "unseen": "drop",
-        "max_rounds": 50,
-        "max_sections": 8,
-        "criterion": "heldout",
-        "n_folds": 5,
-        "alpha": 0.5,
-        "bin_ft": 10.0,
-        "seed": 0,
-    },
-    "infer": {
-        "method": "mcmc",
-        "seed": 0,
-        "lw": {
-            "samples": 500_000,
-            "proposal": "prior",
-            "divide": True,
-            "workers": "auto",
-            "scheduler": "",
-        },
-        "mcmc": {
-            "chart": "rewards",
-            "chains": 2,
-            "max_tree_depth": 5,
-            "warmup": 150,
-            "draws": 100,
-            "divide": False,
-            "workers": "auto",
-            "scheduler": "",
-        },
-    },
-    "evaluate": {
-        "fraction": 0.2,
-        "seed": 0,
-        "truth": "",
-    },
-    "report": {
-        "dpi": 110,
-    },
-}
+__all__ = ["Config", "DEFAULTS", "METHODS", "RECORDS", "defaults", "infer_options",
+           "load_config", "set_seed", "stage_options", "stage_record", "to_toml",
+           "write_config"]
 
-METHODS = ("mcmc", "lw")
 
-AUTO = "auto"
-# Keys that take "auto" (-> None) or a value of this type.
-AUTO_OR = {"min_support": int, "workers": int}
-# String keys whose empty value means "not set" (-> None).
-EMPTY_IS_NONE = {"scheduler", "truth"}
+@dataclass(frozen=True)
+class Config(Options):
+    """The whole run configuration: one options record per stage (one TOML table each)."""
+
+    TABLE = ""
+
+    extract: ExtractOptions = option(ExtractOptions(), cli=False,
+                                     help="NGSIM files -> trajectories and the MDP")
+    sections: SectionsOptions = option(SectionsOptions(), cli=False,
+                                       help="the task sections along the road")
+    infer: InferOptions = option(InferOptions(), cli=False,
+                                 help="the posterior over rewards and policies")
+    evaluate: EvaluateOptions = option(EvaluateOptions(), cli=False,
+                                       help="held-out scores")
+    report: ReportOptions = option(ReportOptions(), cli=False, help="the HTML report")
+
+
+#: The record of each table.
+RECORDS: dict[str, type[Options]] = Config.nested()
+
+#: The tables whose ``seed`` :func:`set_seed` sets.
+SEEDED = ("extract", "sections", "infer", "evaluate")
+
+# The thesis's defaults, in TOML form: the records' defaults.
+DEFAULTS: dict[str, Any] = Config().to_table()
 
 
 def defaults() -> dict[str, Any]:
     """A fresh copy of the thesis's defaults."""
     return copy.deepcopy(DEFAULTS)
-
-
-def _typename(value: Any) -> str:
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, int):
-        return "an integer"
-    if isinstance(value, float):
-        return "a number"
-    if isinstance(value, str):
-        return "a string"
-    return type(value).__name__
-
-
-def _check_value(where: str, default: Any, value: Any) -> Any:
-    """``value`` if it has the type of ``default`` (ints widen to floats), else InputError."""
-    key = where.rsplit(".", 1)[-1]
-    if key in AUTO_OR:
-        if value == AUTO or (isinstance(value, AUTO_OR[key]) and not isinstance(value, bool)):
-            return value
-        raise InputError(f"{where}: must be \"auto\" or {_typename(AUTO_OR[key]())}, got {value!r}")
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(default, float):
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        if ok:
-            value = float(value)
-            ok = math.isfinite(value)
-    elif isinstance(default, str):
-        ok = isinstance(value, str)
-    else:  # pragma: no cover - the schema holds only the types above
-        ok = False
-    if not ok:
-        raise InputError(f"{where}: must be {_typename(default)}, got {value!r}")
-    return value
-
-
-def _merge(where: str, base: dict[str, Any], update: Mapping[str, Any]) -> None:
-    """Merge ``update`` into ``base`` in place, checking keys and types against ``base``."""
-    for key, value in update.items():
-        name = f"{where}.{key}" if where else str(key)
-        if key not in base:
-            known = ", ".join(sorted(base))
-            raise InputError(f"{name}: unknown key (known: {known})")
-        if isinstance(base[key], dict):
-            if not isinstance(value, Mapping):
-                raise InputError(f"{name}: must be a table")
-            _merge(name, base[key], value)
-        else:
-            if isinstance(value, Mapping):
-                raise InputError(f"{name}: must be {_typename(base[key])}, not a table")
-            base[key] = _check_value(name, base[key], value)
-
-
-def _validate(cfg: dict[str, Any]) -> None:
-    """Checks of values (not just types) that the stages would otherwise fail on late."""
-    ex, sec, inf, ev = cfg["extract"], cfg["sections"], cfg["infer"], cfg["evaluate"]
-    if inf["method"] not in METHODS:
-        raise InputError(f"infer.method: must be one of {', '.join(METHODS)}, got {inf['method']!r}")
-    if not 0.0 < ev["fraction"] < 1.0:
-        raise InputError(f"evaluate.fraction: must be between 0 and 1, got {ev['fraction']}")
-    if not 0.0 < ex["gamma"] < 1.0:
-        raise InputError(f"extract.gamma: must be between 0 and 1, got {ex['gamma']}")
-    for name, val in (("extract.n_samples", ex["n_samples"]), ("infer.lw.samples", inf["lw"]["samples"]),
-                      ("infer.mcmc.chains", inf["mcmc"]["chains"]), ("infer.mcmc.draws", inf["mcmc"]["draws"]),
-                      ("infer.mcmc.max_tree_depth", inf["mcmc"]["max_tree_depth"]),
-                      ("report.dpi", cfg["report"]["dpi"])):
-        if val < 1:
-            raise InputError(f"{name}: must be at least 1, got {val}")
-    from mergeirl.inference.mcmc import MAX_TREE_DEPTH
-
-    if inf["mcmc"]["max_tree_depth"] > MAX_TREE_DEPTH:
-        raise InputError(f"infer.mcmc.max_tree_depth: must be at most {MAX_TREE_DEPTH}, "
-                         f"got {inf['mcmc']['max_tree_depth']}")
-    if inf["mcmc"]["warmup"] < 0:
-        raise InputError(f"infer.mcmc.warmup: must be at least 0, got {inf['mcmc']['warmup']}")
-    for name, val in (("sections.atom", sec["atom"]), ("sections.epsilon", sec["epsilon"]),
-                      ("sections.delta", sec["delta"])):
-        if val <= 0:
-            raise InputError(f"{name}: must be positive, got {val}")
-    for name, val, choices in _choices(cfg):
-        if val not in choices:
-            raise InputError(f"{name}: must be one of {', '.join(choices)}, got {val!r}")
-
-
-def _choices(cfg: dict[str, Any]) -> list[tuple[str, Any, tuple[str, ...]]]:
-    """(key, value, allowed values) of the keys that name a choice, from the stages' own lists."""
-    from mergeirl import sections
-    from mergeirl.inference.mcmc import CHARTS
-    from mergeirl.inference.proposals import PROPOSALS
-
-    sec = cfg["sections"]
-    return [("sections.method", sec["method"], tuple(sections.METHODS)),
-            ("sections.criterion", sec["criterion"], tuple(sections.CRITERIA)),
-            ("sections.unseen", sec["unseen"], tuple(sections.UNSEEN_RULES)),
-            ("sections.into", sec["into"], ("closest", "previous")),
-            ("infer.lw.proposal", cfg["infer"]["lw"]["proposal"], tuple(PROPOSALS)),
-            ("infer.mcmc.chart", cfg["infer"]["mcmc"]["chart"], tuple(CHARTS))]
 
 
 def _dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -227,15 +100,22 @@ def _dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _record(cfg: Mapping[str, Any]) -> Config:
+    """The validated :class:`Config` of a (TOML-form) configuration dict."""
+    return Config.from_table(cfg, where="")
+
+
 def load_config(path: Path | str | None = None, overrides: Mapping[str, Any] | None = None
                 ) -> dict[str, Any]:
     """The resolved configuration: defaults, then the TOML file at ``path``, then ``overrides``.
 
     ``overrides`` maps dotted keys (``"infer.method"``) or tables to values; ``None`` values
     are ignored (an option the user did not give).  Unknown keys, wrong types and
-    out-of-range values raise :class:`InputError` naming the key.
+    out-of-range values raise :class:`InputError` naming the key (prefixed with the file's
+    path for a key of the file).  Returns the TOML form (``"auto"``/``""`` for unset
+    values) as a nested dict; :func:`stage_record` gives a table's record.
     """
-    cfg = defaults()
+    cfg = Config()
     if path is not None:
         path = Path(path)
         if not path.is_file():
@@ -245,42 +125,51 @@ def load_config(path: Path | str | None = None, overrides: Mapping[str, Any] | N
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise InputError(f"{path}: not valid TOML ({exc})") from None
         try:
-            _merge("", cfg, data)
-            _validate(cfg)
+            cfg = Config.from_table(data, where="")
         except InputError as exc:
             raise InputError(f"{path}: {exc}") from None
     if overrides:
-        _merge("", cfg, _dotted({k: v for k, v in overrides.items() if v is not None}))
-    _validate(cfg)
+        given = _dotted({k: v for k, v in overrides.items() if v is not None})
+        cfg = Config.from_table(given, where="", base=cfg)
+    return cfg.to_table()
+
+
+def set_seed(cfg: dict[str, Any], seed: int, *, name: str = "seed") -> dict[str, Any]:
+    """Set every stage's seed to ``seed`` (the ``--seed`` of ``run`` and ``demo``), in place.
+
+    A seed no stage takes (negative, not an integer) raises InputError naming ``name``.
+    """
+    for table in SEEDED:
+        RECORDS[table].make({"seed": seed}, label=lambda _key: name)
+    for table in SEEDED:
+        cfg[table]["seed"] = seed
     return cfg
 
 
-def set_seed(cfg: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Set every stage's seed to ``seed`` (the ``--seed`` of ``run`` and ``demo``), in place."""
-    for table in ("extract", "sections", "infer", "evaluate"):
-        cfg[table]["seed"] = int(seed)
-    return cfg
+def stage_record(cfg: Mapping[str, Any], table: str) -> Options:
+    """The options record of one table of a resolved config (validated again: the dict
+    may have been changed since it was loaded)."""
+    if table not in RECORDS:
+        raise InputError(f"{table}: unknown table (known: {', '.join(RECORDS)})")
+    return RECORDS[table].from_table(cfg.get(table, {}), table)
 
 
-def _unset(key: str, value: Any) -> Any:
-    if (key in AUTO_OR and value == AUTO) or (key in EMPTY_IS_NONE and value == ""):
-        return None
-    return value
+def stage_options(cfg: Mapping[str, Any], table: str) -> dict[str, Any]:
+    """Keyword options for a stage from one table: unset values become None, sub-tables
+    (``infer.lw``, ``infer.mcmc``) dropped."""
+    return {k: v for k, v in stage_record(cfg, table).to_dict().items()
+            if not isinstance(v, dict)}
 
 
-def stage_options(cfg: dict[str, Any], table: str) -> dict[str, Any]:
-    """Keyword options for a stage from one table: unset values become None, sub-tables dropped."""
-    return {k: _unset(k, v) for k, v in cfg[table].items() if not isinstance(v, dict)}
-
-
-def infer_options(cfg: dict[str, Any], method: str | None = None) -> tuple[str, dict[str, Any]]:
-    """(method, options) for :func:`mergeirl.inference.fit` / ``infer_run`` from ``[infer]``."""
-    method = method or cfg["infer"]["method"]
+def infer_options(cfg: Mapping[str, Any], method: str | None = None) -> tuple[str, dict[str, Any]]:
+    """(method, options) for :func:`mergeirl.inference.fit` / ``infer_run`` from ``[infer]``:
+    ``seed`` and the fields of the method's record (:mod:`mergeirl.inference.options`)."""
+    record = stage_record(cfg, "infer")
+    assert isinstance(record, InferOptions)
+    method = method or record.method
     if method not in METHODS:
         raise InputError(f"infer.method: must be one of {', '.join(METHODS)}, got {method!r}")
-    opts = {"seed": cfg["infer"]["seed"]}
-    opts.update({k: _unset(k, v) for k, v in cfg["infer"][method].items()})
-    return method, opts
+    return method, {"seed": record.seed, **record.method_options(method).to_dict()}
 
 
 # -- a tiny TOML writer (values: bool, int, float, str; nested tables) ----------------------------
@@ -326,8 +215,11 @@ def to_toml(cfg: Mapping[str, Any]) -> str:
 
 
 def write_config(path: Path | str, cfg: Mapping[str, Any]) -> Path:
-    """Write the resolved config as TOML (atomically), with a header naming the package version."""
+    """Write the resolved config as TOML (atomically), with a header naming the package
+    version; the config is validated first, so a bad option leaves no file behind."""
     from mergeirl import __version__
+
+    _record(cfg)
 
     header = f"# mergeirl {__version__}: the resolved configuration of this run\n\n"
     return write_text(path, header + to_toml(cfg))

@@ -9,7 +9,7 @@ A's position relative to C (``-gap``) and A's relative velocity gives Fig 2.5's 
     relvel' = relvel + a dt
     gap'    = gap - relvel dt - a dt^2 / 2
 
-:func:`transition_model` samples that update (DESIGN.md, "Transition model"): for every
+:func:`transition_model` samples that update (docs/design.md, "Transition model"): for every
 state s and action a, ``n_samples`` start points are drawn with replacement from the
 observed continuous (gap, relvel) points that fall in s (uniformly in s's cell when s was
 never observed, the open bins closed by the state space's ranges), an acceleration is

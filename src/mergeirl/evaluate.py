@@ -25,6 +25,7 @@ import functools
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,7 @@ import pandas as pd
 from mergeirl.errors import InputError
 from mergeirl.io import read_json, write_json
 from mergeirl.mdp import MDP
+from mergeirl.options import Options, option
 from mergeirl.runfolder import (
     EVALUATION_JSON,
     SECTIONS_JSON,
@@ -135,7 +137,7 @@ Fitter = Callable[..., Any]
 def _default_fitter(method: str, N: np.ndarray, n_traj: np.ndarray, mdp: MDP, **options: Any) -> Any:
     from mergeirl.inference import fit
 
-    return fit(method, N, n_traj, mdp, **options)
+    return fit(N, n_traj, mdp, method=method, **options)
 
 
 def _summary_of(result: Any) -> dict[str, Any]:
@@ -245,46 +247,69 @@ def _say(msg: str) -> None:
     sys.stderr.flush()
 
 
-# Fit options read from a summary.json's top level when it has no "options"/"config" table.
-_RECORDED_KEYS = ("seed", "chains", "warmup", "draws", "divide")
-
-
 def fit_settings_of(run: Path) -> tuple[str | None, dict[str, Any]]:
-    """The method and fit options recorded in the run's ``summary.json`` (None, {} when absent)."""
+    """The method and fit settings recorded in the run's ``summary.json`` (its ``settings``
+    key, written by :func:`mergeirl.inference.infer_run`); (None, {}) when absent."""
     path = run / SUMMARY_JSON
     if not path.exists():
         return None, {}
     summary = read_json(path)
-    opts = summary.get("options") or summary.get("config")
-    if not isinstance(opts, dict):
-        opts = {k: summary[k] for k in _RECORDED_KEYS if summary.get(k) is not None}
-    return summary.get("method"), {k: v for k, v in opts.items() if k != "method"}
+    settings = summary.get("settings")
+    if not isinstance(settings, dict):
+        raise InputError(f"{path}: no 'settings' table (re-run `mergeirl infer`)")
+    return summary.get("method"), dict(settings)
 
 
-def evaluate_run(run: Path | str, *, truth: Path | str | None = None, fraction: float = 0.2,
-                 seed: int = 0, method: str | None = None, progress: bool = True,
-                 fit_seed: int | None = None, keep_sections: bool = False,
-                 **fit_options: Any) -> dict[str, Any]:
+@dataclass(frozen=True)
+class EvaluateOptions(Options):
+    """``[evaluate]``: the held-out split and the simulator's truth to score against."""
+
+    TABLE = "evaluate"
+
+    fraction: float = option(0.2, gt=0, lt=1, help="fraction of vehicles held out")
+    seed: int = option(0, ge=0, help="seed of the held-out split")
+    truth: str | None = option(None, metavar="FILE",
+                               help="truth.json of simulated data: adds policy and "
+                                    "section-bound errors")
+
+
+def evaluate_run(run: Path | str, *, options: EvaluateOptions | None = None,
+                 method: str | None = None, progress: bool = True, fit_seed: int | None = None,
+                 keep_sections: bool = False, **overrides: Any) -> dict[str, Any]:
     """:func:`evaluate` on a run folder; writes ``evaluation.json`` and returns its content.
+
+    The split is ``options`` (default :class:`EvaluateOptions`'s) with those of ``overrides``
+    that are its fields (``fraction``, ``seed`` -- the held-out split's --, ``truth``)
+    replacing them; a bad value raises InputError naming the option.  The other
+    ``overrides`` are fit options.
 
     The sections are found again on the training vehicles with the settings recorded in
     ``sections.json`` (``keep_sections=True``, or a run without that file, uses the run's
     bounds as they are).
 
-    ``seed`` seeds the held-out split; ``fit_seed`` the refits.  ``method``, ``fit_seed`` and
-    ``fit_options`` default to those recorded in the run's ``summary.json`` (the ``infer``
-    stage's; for another method, that method's defaults), else ``mcmc`` with its defaults.
+    ``fit_seed`` seeds the refits.  ``method``, ``fit_seed`` and the fit options default to
+    those recorded in the run's ``summary.json`` (the ``infer`` stage's; for another
+    method, that method's defaults), else ``mcmc`` with its defaults.
     """
+    names = {f.name for f in fields(EvaluateOptions)}
+    given = {k: v for k, v in overrides.items() if k in names}
+    if isinstance(given.get("truth"), Path):
+        given["truth"] = str(given["truth"])
+    opts = EvaluateOptions.make(given, label=str, base=options or EvaluateOptions())
+    fit_options = {k: v for k, v in overrides.items() if k not in names}
+    fraction, seed, truth = opts.fraction, opts.seed, opts.truth
+    if truth is not None and not Path(truth).is_file():
+        raise InputError(f"{truth}: truth file not found")
     run = require_run(run)
     traj = load_trajectories(run)
     mdp = load_mdp(run)
     bounds = load_bounds(run)
     recorded_method, recorded = fit_settings_of(run)
     method = method or recorded_method or "mcmc"
-    options = {**(recorded if method == recorded_method else {}), **fit_options}
-    options.pop("progress", None)
-    recorded_seed = options.pop("seed", None)
-    options["seed"] = fit_seed if fit_seed is not None else (recorded_seed if recorded_seed is not None else 0)
+    settings = {**(recorded if method == recorded_method else {}), **fit_options}
+    settings.pop("progress", None)
+    recorded_seed = settings.pop("seed", None)
+    settings["seed"] = fit_seed if fit_seed is not None else (recorded_seed if recorded_seed is not None else 0)
     truth_arrays = load_truth(truth) if truth is not None else None
     refind = None
     sections_file = run / SECTIONS_JSON
@@ -295,12 +320,12 @@ def evaluate_run(run: Path | str, *, truth: Path | str | None = None, fraction: 
             refind = functools.partial(find_bounds, n_states=ss.n_states, n_actions=ss.n_actions,
                                        config=config)
     out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, split_seed=seed,
-                   method=method, progress=progress, refind=refind, **options)
+                   method=method, progress=progress, refind=refind, **settings)
     if truth is not None:
         out["truth"]["file"] = str(truth)
     out["config"] = {"fraction": fraction, "seed": seed, "method": method,
                      "keep_sections": keep_sections,
-                     "truth": str(truth) if truth is not None else None, "fit_options": options}
+                     "truth": str(truth) if truth is not None else None, "fit_options": settings}
     write_json(run / EVALUATION_JSON, _finite(out))
     return out
 

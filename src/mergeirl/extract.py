@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,7 @@ from mergeirl.features import car_a_frames
 from mergeirl.io import save_npz, write_json, write_parquet
 from mergeirl.mdp import DT
 from mergeirl.ngsim import read_frames
+from mergeirl.options import Options, option
 from mergeirl.statespace import StateSpace
 from mergeirl.statespace import get as get_statespace
 
@@ -38,15 +40,22 @@ READ_COLUMNS = ("vehicle", "frame", "local_y", "length", "vel", "acc", "lane", "
                 "space_headway")
 
 
-def _check(lane: int, default_length: float, n_samples: int, gamma: float) -> None:
-    if not default_length > 0:
-        raise InputError(f"--default-length: must be > 0 ft, got {default_length}")
-    if int(n_samples) < 1:
-        raise InputError(f"--samples: must be at least 1, got {n_samples}")
-    if not 0 < gamma < 1:
-        raise InputError(f"gamma: must be in (0, 1), got {gamma}")
-    if int(lane) != lane:
-        raise InputError(f"--lane: must be a whole number, got {lane}")
+@dataclass(frozen=True)
+class ExtractOptions(Options):
+    """``[extract]``: which frames are car A's and how the MDP is built (thesis Ch. 2)."""
+
+    TABLE = "extract"
+
+    lane: int = option(6, ge=1, help="car A's lane")
+    location: str = option("i-80", help="Location kept from a combined csv")
+    statespace: str = option("thesis", metavar="NAME|FILE.toml",
+                             help="state space: thesis, fine, or a TOML file of bin edges")
+    default_length: float = option(14.0, gt=0, metavar="FT",
+                                   help="leader length in ft used where NGSIM gives 0")
+    n_samples: int = option(1000, ge=1, flag="--samples", metavar="N",
+                            help="transition-model samples per state and action (Fig 2.5)")
+    seed: int = option(0, ge=0, help="seed of the transition model")
+    gamma: float = option(0.99, gt=0, lt=1, cli=False, help="discount factor of the MDP")
 
 
 def _statespace(spec: str | StateSpace | None) -> StateSpace:
@@ -62,12 +71,15 @@ def label(car: pd.DataFrame, ss: StateSpace) -> pd.DataFrame:
     return out[list(runfolder.TRAJECTORY_COLUMNS)]
 
 
-def extract_run(inputs: Sequence[Path | str], run: Path | str, *, lane: int = 6,
-                location: str = "i-80", statespace: str | StateSpace = "thesis",
-                default_length: float = 14.0, n_samples: int = 1000, seed: int = 0,
-                gamma: float = 0.99, progress: bool = True) -> dict[str, Any]:
+def extract_run(inputs: Sequence[Path | str], run: Path | str, *,
+                options: ExtractOptions | None = None, progress: bool = True,
+                **overrides: Any) -> dict[str, Any]:
     """Extract car A's trajectories and the MDP from NGSIM files into the run folder ``run``.
 
+    The settings are ``options`` (default :class:`ExtractOptions`'s) with ``overrides``
+    (its field names: ``lane``, ``location``, ``statespace`` -- a name, a TOML file or a
+    :class:`~mergeirl.statespace.StateSpace` --, ``default_length``, ``n_samples``, ``seed``,
+    ``gamma``) replacing them; a bad value raises InputError naming the option.
     ``inputs`` are native or combined-csv NGSIM files (see :mod:`mergeirl.ngsim`; csv rows
     are kept for ``location``); car A is every vehicle in ``lane`` with a leader
     (:mod:`mergeirl.features`, gap with ``default_length`` for zero lengths).  The transition
@@ -88,9 +100,14 @@ def extract_run(inputs: Sequence[Path | str], run: Path | str, *, lane: int = 6,
     run = Path(run)
     if run.exists() and not run.is_dir():
         raise InputError(f"{run}: exists and is not a folder")
-    _check(lane, default_length, n_samples, gamma)
-    ss = _statespace(statespace)
-    lane, n_samples, seed = int(lane), int(n_samples), int(seed)
+    space = overrides.pop("statespace", None) if isinstance(overrides.get("statespace"),
+                                                             StateSpace) else None
+    if isinstance(overrides.get("statespace"), Path):  # a TOML file of bin edges
+        overrides["statespace"] = str(overrides["statespace"])
+    opts = ExtractOptions.make(overrides, label=str, base=options or ExtractOptions())
+    ss = space if space is not None else _statespace(opts.statespace)
+    lane, location, default_length = opts.lane, opts.location, opts.default_length
+    n_samples, seed, gamma = opts.n_samples, opts.seed, opts.gamma
 
     frames, stats = read_frames(files, location=location, columns=READ_COLUMNS,
                                 progress=progress)

@@ -3,7 +3,7 @@
 Car A is any vehicle in the study lane (lane 6 of I-80, the rightmost lane beside the
 on-ramp); its leader, car C, is the vehicle NGSIM names in ``Preceding`` for the same
 frame, whatever lane that vehicle's row is in (its row is used as is).  Thesis Tables
-2.1/2.2 and DESIGN.md, "Thesis parameters":
+2.1/2.2 and docs/design.md, "Thesis parameters":
 
 * gap x_AC (ft) = Space_Headway (front to front) minus the leader's length.  When
   Space_Headway is missing or 0, the front-to-front distance is the leader's Local_Y minus

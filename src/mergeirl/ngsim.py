@@ -1,6 +1,6 @@
 """Read and validate NGSIM vehicle trajectories into one columnar frames table.
 
-Two formats are accepted (DESIGN.md, "Data formats the reader must accept"):
+Two formats are accepted (docs/design.md, "Data formats the reader must accept"):
 
 * **native** -- the I-80 ``trajectories-0400-0415.txt`` files and their siblings: no header,
   18 columns separated by runs of spaces, tabs or single spaces, in the order of
@@ -157,7 +157,7 @@ def _open(path: Path) -> tuple[IO[bytes], IO[bytes]]:
     """(raw file, decompressed stream); the raw file's position drives the progress bar."""
     raw = open(path, "rb")  # noqa: SIM115 - closed by the caller
     if path.suffix.lower() == ".gz":
-        return raw, gzip.GzipFile(fileobj=raw, mode="rb")
+        return raw, gzip.GzipFile(fileobj=raw, mode="rb")  # type: ignore[return-value]
     return raw, raw
 
 

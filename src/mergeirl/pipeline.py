@@ -17,7 +17,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from mergeirl.config import METHODS, infer_options, load_config, stage_options, write_config
+from mergeirl.config import (
+    METHODS,
+    infer_options,
+    load_config,
+    stage_options,
+    stage_record,
+    write_config,
+)
 from mergeirl.errors import InputError
 from mergeirl.runfolder import CONFIG_TOML
 
@@ -51,10 +58,10 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
     "report", "seconds"}``: each stage's summary and the report's path.
     """
     cfg = config if config is not None else load_config()
-    inputs = [Path(p) for p in inputs]
-    if not inputs:
+    paths = [Path(p) for p in inputs]
+    if not paths:
         raise InputError("run: give at least one input file")
-    for p in inputs:
+    for p in paths:
         if not p.is_file():
             raise InputError(f"{p}: file not found")
     run = Path(run)
@@ -76,7 +83,7 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
     t0 = time.perf_counter()
     out: dict[str, Any] = {"run": run, "config": cfg}
     out["extract"] = _stage(1, "extract", progress,
-                            lambda: extract_run(inputs, run, **stage_options(cfg, "extract"),
+                            lambda: extract_run(paths, run, **stage_options(cfg, "extract"),
                                                 progress=progress),
                             lambda s: f"{s['vehicles']} vehicles, {s['frames']} car-A frames")
     out["sections"] = _stage(2, "sections", progress,
@@ -84,7 +91,8 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
                                                   progress=progress),
                              lambda s: "bounds " + ", ".join(f"{lo:g}-{hi:g}" for lo, hi in s["bounds"]))
     out["infer"] = _stage(3, f"infer ({method})", progress,
-                          lambda: infer_run(run, method=method, **fit_opts, progress=progress))
+                          lambda: infer_run(run, stage_record(cfg, "infer"),  # type: ignore[arg-type]
+                                            progress=progress))
     if isinstance(out["infer"], dict) and out["infer"].get("warning"):
         # the same one line as `mergeirl infer` (not converged, or a degenerate weighting)
         sys.stderr.write(f"warning: {out['infer']['warning']}\n")

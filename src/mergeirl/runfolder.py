@@ -1,4 +1,4 @@
-"""File names of a run folder and the loaders every stage uses (DESIGN.md, "Stages").
+"""File names of a run folder and the loaders every stage uses (docs/design.md, "Stages").
 
 | file | written by |
 | --- | --- |
@@ -30,6 +30,7 @@ MDP_JSON = "mdp.json"
 EXTRACT_JSON = "extract.json"
 SECTIONS_JSON = "sections.json"
 POSTERIOR_NPZ = "posterior.npz"
+POSTERIOR_NC = "posterior.nc"
 SUMMARY_JSON = "summary.json"
 EVALUATION_JSON = "evaluation.json"
 REPORT_HTML = "report.html"

@@ -37,35 +37,20 @@ side has seen every state the atom has, so "seen on both sides" means "seen in t
 Atoms with no data are left out of a spread's average over atoms (no evidence either way);
 a cluster with no data has spread 0.
 
-Noise, measured (``benchmarks/bench_sections.py``): a 2.5 ft atom holds a few frames per
-state, and the mean Hellinger distance of an n-draw empirical action distribution from the
-true one is 0.53 for n = 1, 0.37 for 5, 0.31 for 10 and 0.15 for 50 (the simulator's
-pre-merge policy).  So the spread of a cluster with *one* policy is far from 0: about
-0.30 (``drop``) on thesis-size single-policy simulated data and 0.39 on the tests' direct
-generator, whose atoms spread their frames over twice as many states -- above epsilon, so
-split always runs down to single atoms, and near delta.  Split-merge separates tasks only
-in the window where one task's noise spread is below delta and a union across a task
-bound is above it.  On the simulator (10 seeds for each of two bound sets) the pre- and
-post-merge tasks sit at 0.29-0.32 and the merge task at 0.32-0.33, around delta: the
-merge task stayed whole (three sections, bounds within 25 ft) in 8 of the 9 runs where its
-spread was at most 0.324 and in none of the 11 where it was larger, breaking into pieces
-longer than the length and support rule removes; every true bound was found in all 20 runs,
-since unions across a bound have spreads of 0.38 and more (whole road 0.44-0.46).  The
-pieces differ from each other no more than random halves of the same vehicles do
-(Eq 3.1 distance 0.15-0.21, null 95% points 0.16-0.22, p 0.09-0.9), while the true bounds
-are at 0.37-0.55 with no null draw that far; :func:`merge_indistinct` removes the pieces'
-cuts and leaves three sections in 19 of the 20 runs.  It is the
-noise that lifts those unions over delta: without noise, two sections whose policies are
-at Eq 3.1 distance d give a union spread of about d / 2, and the simulator's neighbouring
-policies are only 0.23 and 0.37 apart.  :func:`segment` has no such threshold.
+How noisy a 2.5 ft atom is, and so in which window split-merge can tell tasks apart
+(measured figures: docs/sections.md, from ``benchmarks/bench_sections.py``): the spread of
+a cluster with one policy is far from 0, near delta, so split-merge separates tasks only
+where one task's noise spread is below delta and a union across a task bound is above it;
+:func:`merge_indistinct` removes cuts that a vehicle-resampling test cannot tell apart, and
+:func:`segment` has no such threshold.  The stage's options and their defaults are
+:class:`SectionsOptions`.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +58,7 @@ import numpy as np
 import pandas as pd
 
 from mergeirl.errors import InputError
+from mergeirl.options import OptionError, Options, option
 
 ROAD = (0.0, 1200.0)  # ft, thesis Sec. 3.1
 ATOM = 2.5  # ft, thesis Sec. 3.1
@@ -200,7 +186,7 @@ def _mean_over_states(h: np.ndarray, seen: np.ndarray, unseen: str,
     if unseen == "zero":
         return hs / h.shape[-1]
     if unseen == "pairs":
-        w = np.where(seen, weight, 0.0)
+        w = np.where(seen, weight, 0.0)  # type: ignore[arg-type]
         ws = w.sum(-1)
         return np.divide((h * w).sum(-1), ws, out=np.full(hs.shape, np.nan), where=ws > 0)
     k = seen.sum(-1)
@@ -262,7 +248,7 @@ class _Atoms:
             return 0.0
         key = (lo, hi)
         if key not in self._spread:
-            has = self.has_data[lo:hi]
+            has = self.has_data[lo:hi]  # type: ignore[index]
             self._spread[key] = float(self.distances(lo, hi)[has].mean()) if has.any() else 0.0
         return self._spread[key]
 
@@ -875,36 +861,57 @@ def road_profile(y: Any, vel: Any, accel: Any, *, road: tuple[float, float] = RO
 # the run-folder stage
 # --------------------------------------------------------------------------------------------
 
-def _check_options(method: str, epsilon: float, delta: float, max_sections: int,
-                   criterion: str, n_folds: int, alpha: float, min_length_ft: float,
-                   min_support: int | None, unseen: str, into: str, bin_ft: float,
-                   segment_min_length_ft: float, test_level: float = TEST_LEVEL,
-                   n_draws: int = N_DRAWS) -> None:
-    if method not in METHODS:
-        raise InputError(f"--method: must be one of {list(METHODS)}, got {method!r}")
-    for name, v in (("--epsilon", epsilon), ("--delta", delta), ("alpha", alpha),
-                    ("bin_ft", bin_ft)):
-        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-            raise InputError(f"{name}: must be a positive number, got {v}")
-    for name, v in (("--min-length", min_length_ft),
-                    ("--segment-min-length", segment_min_length_ft)):
-        if not (math.isfinite(v) and v >= 0):
-            raise InputError(f"{name}: must be a non-negative number, got {v}")
-    if min_support is not None and min_support < 0:
-        raise InputError(f"--min-support: must be non-negative, got {min_support}")
-    if not (math.isfinite(test_level) and 0.0 <= test_level < 1.0):
-        raise InputError(f"--test-level: must be in [0, 1), got {test_level}")
-    if n_draws < 1:
-        raise InputError(f"--draws: must be at least 1, got {n_draws}")
-    if max_sections < 1:
-        raise InputError(f"--max-sections: must be at least 1, got {max_sections}")
-    if criterion not in CRITERIA:
-        raise InputError(f"--criterion: must be one of {list(CRITERIA)}, got {criterion!r}")
-    if n_folds < 2:
-        raise InputError(f"--folds: must be at least 2, got {n_folds}")
-    _check_unseen(unseen)
-    if into not in ("closest", "previous"):
-        raise InputError(f"into: must be 'closest' or 'previous', got {into!r}")
+INTO_RULES = ("closest", "previous")
+
+
+@dataclass(frozen=True)
+class SectionsOptions(Options):
+    """``[sections]``: how the task sections are found (thesis Ch. 3) -- the method, the
+    split-merge thresholds and adjustment rule, the segmentation's criterion and folds."""
+
+    TABLE = "sections"
+
+    method: str = option("splitmerge", choices=METHODS,
+                         help="thesis split-merge clustering or optimal segmentation")
+    atom: float = option(ATOM, gt=0, cli=False,
+                         help="length of an atomic section in ft (must tile the road 0-1200 ft)")
+    epsilon: float = option(EPSILON, gt=0, help="split-merge: split threshold")
+    delta: float = option(DELTA, gt=0, help="split-merge: merge threshold")
+    min_length_ft: float = option(MIN_LENGTH_FT, ge=0, flag="--min-length", metavar="FT",
+                                  help="split-merge adjustment: shortest section in ft")
+    min_support: int | None = option(None, ge=0, metavar="N",
+                                     help="split-merge adjustment: fewest state-action pairs; "
+                                          "unset means n_states * n_actions")
+    test_level: float = option(TEST_LEVEL, ge=0, lt=1, metavar="P",
+                               help="split-merge adjustment: merge neighbours whose "
+                                    "vehicle-resampling test p-value is above P (0: off)")
+    n_draws: int = option(N_DRAWS, ge=1, flag="--draws", metavar="B",
+                          help="split-merge adjustment: null draws per test")
+    into: str = option("closest", choices=INTO_RULES, cli=False,
+                       help="split-merge adjustment: merge a violating section into the "
+                            "closer neighbour or always the previous one")
+    unseen: str = option("drop", choices=UNSEEN_RULES,
+                         help="split-merge: how Eq 3.1 treats states unseen on one side")
+    max_rounds: int = option(50, ge=1, cli=False, help="split-merge: most split-merge rounds")
+    max_sections: int = option(8, ge=1, metavar="K",
+                               help="segment: largest number of sections tried")
+    criterion: str = option("heldout", choices=CRITERIA,
+                            help="segment: how the number of sections is chosen")
+    n_folds: int = option(5, ge=2, flag="--folds",
+                          help="segment: vehicle folds for the held-out score")
+    alpha: float = option(0.5, gt=0, cli=False,
+                          help="segment: Dirichlet pseudo-count of the held-out score")
+    segment_min_length_ft: float = option(0.0, ge=0, flag="--segment-min-length", metavar="FT",
+                                          help="segment: shortest section allowed in ft "
+                                               "(0: no constraint)")
+    bin_ft: float = option(10.0, gt=0, cli=False, help="bin width in ft of the road profile")
+    seed: int = option(0, ge=0, help="seed of the fold assignment and the neighbour test")
+
+    def check(self) -> None:
+        try:
+            n_atoms_of(ROAD, self.atom)
+        except InputError as exc:
+            raise OptionError("atom", str(exc).split(": ", 1)[-1]) from None
 
 
 def _support(counts: np.ndarray, clusters: Sequence[tuple[int, int]]) -> list[int]:
@@ -912,17 +919,13 @@ def _support(counts: np.ndarray, clusters: Sequence[tuple[int, int]]) -> list[in
     return [int(per_atom[lo:hi].sum()) for lo, hi in clusters]
 
 
-def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float = EPSILON,
-                 delta: float = DELTA, atom: float = ATOM, road: tuple[float, float] = ROAD,
-                 min_length_ft: float = MIN_LENGTH_FT, min_support: int | None = None,
-                 test_level: float = TEST_LEVEL, n_draws: int = N_DRAWS,
-                 max_sections: int = 8, criterion: str = "heldout", n_folds: int = 5,
-                 alpha: float = 0.5, unseen: str = "drop", into: str = "closest",
-                 max_rounds: int = 50, segment_min_length_ft: float = 0.0,
-                 bin_ft: float = 10.0, seed: int = 0,
-                 progress: bool = False) -> dict[str, Any]:
+def sections_run(run: Path | str, *, options: SectionsOptions | None = None,
+                 road: tuple[float, float] = ROAD, progress: bool = False,
+                 **overrides: Any) -> dict[str, Any]:
     """Find the task sections of a run folder and write ``sections.json`` (atomically).
 
+    The settings are ``options`` (default :class:`SectionsOptions`'s) with ``overrides``
+    (its field names) replacing them; a bad value raises InputError naming the option.
     Reads ``trajectories.parquet`` (y, state, action, vehicle, vel, accel) and the state
     space of ``mdp.json``.  ``method="splitmerge"``: :func:`split_merge`, then :func:`adjust`
     and :func:`merge_indistinct` at ``test_level`` (0: off) with ``n_draws`` null draws
@@ -940,10 +943,9 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     from mergeirl.io import write_json
     from mergeirl.runfolder import SECTIONS_JSON, TRAJECTORIES, load_mdp, load_trajectories
 
-    _check_options(method, epsilon, delta, max_sections, criterion, n_folds, alpha,
-                   min_length_ft, min_support, unseen, into, bin_ft, segment_min_length_ft,
-                   test_level, n_draws)
-    n_atoms_of(road, atom)
+    opts = SectionsOptions.make(overrides, label=str, base=options or SectionsOptions())
+    road = (float(road[0]), float(road[1]))
+    n_atoms_of(road, opts.atom)
     run = Path(run)
     traj = load_trajectories(run)
     ss = load_mdp(run).statespace
@@ -952,84 +954,84 @@ def sections_run(run: Path | str, *, method: str = "splitmerge", epsilon: float 
     state = traj["state"].to_numpy()
     action = traj["action"].to_numpy()
     try:
-        counts = atom_counts(y, state, action, S, A, road=road, atom=atom)
+        counts = atom_counts(y, state, action, S, A, road=road, atom=opts.atom)
     except ValueError as exc:
         raise InputError(f"{run / TRAJECTORIES}: {exc}") from None
     with tqdm(total=2, desc="sections", unit="step", disable=not progress) as bar:
-        out, config = _find_sections(counts, traj, method=method, epsilon=epsilon, delta=delta,
-                                     atom=atom, road=road, min_length_ft=min_length_ft,
-                                     min_support=min_support, test_level=test_level,
-                                     n_draws=n_draws, max_sections=max_sections,
-                                     criterion=criterion, n_folds=n_folds, alpha=alpha,
-                                     unseen=unseen, into=into, max_rounds=max_rounds,
-                                     segment_min_length_ft=segment_min_length_ft, seed=seed)
+        out, config = _find_sections(counts, traj, opts, road)
         bar.update()
         prof = road_profile(y, traj["vel"].to_numpy(np.float64),
-                            traj["accel"].to_numpy(np.float64), road=road, bin_ft=bin_ft)
+                            traj["accel"].to_numpy(np.float64), road=road, bin_ft=opts.bin_ft)
         bar.update()
     out["road_profile"] = {c: [None if (isinstance(v, float) and math.isnan(v)) else v
                                for v in prof[c].tolist()] for c in ("y", "vel", "accel", "frames")}
-    config["road_profile_bin_ft"] = bin_ft
+    config["road_profile_bin_ft"] = opts.bin_ft
     out["config"] = config
     write_json(run / SECTIONS_JSON, out)
     return out
+
+
+def recorded_options(config: dict[str, Any]) -> SectionsOptions:
+    """The :class:`SectionsOptions` that a ``sections.json``'s ``config`` table records.
+
+    Keys of that table that are not options (counts, the rule texts) are ignored; what the
+    file does not record takes the record's default, except the neighbour test, which files
+    written before it existed did not run (``test_level`` 0).  The split-merge adjustment's
+    settings are read from its ``adjust`` sub-table; a segmentation's ``min_length_ft`` is
+    its ``segment_min_length_ft``.
+    """
+    method = config.get("method")
+    if method not in METHODS:
+        raise InputError(f"sections config: unknown method {method!r}")
+    known = {f.name for f in fields(SectionsOptions)}
+    values = {k: v for k, v in config.items()
+              if k in known and v is not None and not isinstance(v, dict | list)}
+    if method == "segment":
+        values["segment_min_length_ft"] = values.pop("min_length_ft", 0.0)
+    else:
+        values.pop("min_length_ft", None)
+        adj = config.get("adjust") or {}
+        values.update({k: adj[k] for k in ("min_length_ft", "min_support", "into")
+                       if adj.get(k) is not None})
+        test = adj.get("test") or {}  # files written before the test existed: no test
+        values["test_level"] = test.get("level", 0.0)
+        if test.get("n_draws") is not None:
+            values["n_draws"] = test["n_draws"]
+    return SectionsOptions.make(values, label=lambda name: f"sections config: {name}")
 
 
 def find_bounds(traj: pd.DataFrame, n_states: int, n_actions: int,
                 config: dict[str, Any]) -> np.ndarray:
     """Section bounds (K, 2) of ``traj`` found with the settings a ``sections.json`` records.
 
-    ``config`` is that file's ``config`` table (as written by :func:`sections_run`); the same
-    method, thresholds, adjustment rule, folds and seed are applied to other frames, e.g.
-    the training vehicles of a held-out evaluation, so that held-out vehicles do not
-    choose the sections they are scored on.
+    ``config`` is that file's ``config`` table (as written by :func:`sections_run`, read by
+    :func:`recorded_options`); the same method, thresholds, adjustment rule, folds and seed
+    are applied to other frames, e.g. the training vehicles of a held-out evaluation, so
+    that held-out vehicles do not choose the sections they are scored on.
     """
-    method = config.get("method")
-    if method not in ("splitmerge", "segment"):
-        raise InputError(f"sections config: unknown method {method!r}")
-    # what the file does not record takes sections_run's defaults
-    wanted = inspect.signature(_find_sections).parameters
-    kw: dict[str, Any] = {k: p.default for k, p in inspect.signature(sections_run).parameters.items()
-                          if k in wanted}
-    kw.update(method=method, road=tuple(float(v) for v in config.get("road", kw["road"])),
-              atom=float(config.get("atom", kw["atom"])), seed=int(config.get("seed", kw["seed"])))
-    if method == "splitmerge":
-        adj = config.get("adjust") or {}
-        kw.update(epsilon=float(config.get("epsilon", kw["epsilon"])),
-                  delta=float(config.get("delta", kw["delta"])),
-                  max_rounds=int(config.get("max_rounds", kw["max_rounds"])),
-                  unseen=str(config.get("unseen", kw["unseen"])),
-                  min_length_ft=float(adj.get("min_length_ft", kw["min_length_ft"])),
-                  min_support=adj.get("min_support"), into=str(adj.get("into", kw["into"])))
-        test = adj.get("test") or {}  # files written before the test existed: no test
-        kw.update(test_level=float(test.get("level", 0.0)),
-                  n_draws=int(test.get("n_draws", kw["n_draws"])))
-    else:
-        kw.update(criterion=str(config.get("criterion", kw["criterion"])),
-                  max_sections=int(config.get("max_sections", kw["max_sections"])),
-                  n_folds=int(config.get("n_folds") or kw["n_folds"]),
-                  alpha=float(config.get("alpha", kw["alpha"])),
-                  segment_min_length_ft=float(config.get("min_length_ft")
-                                              or kw["segment_min_length_ft"]))
-    road, atom = kw["road"], kw["atom"]
+    opts = recorded_options(config)
+    road = tuple(float(v) for v in config.get("road", ROAD))
+    if len(road) != 2:
+        raise InputError(f"sections config: road: must be two numbers, got {list(road)}")
     y = traj["y"].to_numpy(np.float64)
     try:
         counts = atom_counts(y, traj["state"].to_numpy(), traj["action"].to_numpy(),
-                             n_states, n_actions, road=road, atom=atom)
+                             n_states, n_actions, road=(road[0], road[1]), atom=opts.atom)
     except ValueError as exc:
         raise InputError(f"sections: {exc}") from None
-    out, _ = _find_sections(counts, traj, **kw)
+    out, _ = _find_sections(counts, traj, opts, (road[0], road[1]))
     return np.asarray(out["bounds"], dtype=np.float64)
 
 
-def _find_sections(counts: np.ndarray, traj: pd.DataFrame, *, method: str, epsilon: float,
-                   delta: float, atom: float, road: tuple[float, float], min_length_ft: float,
-                   min_support: int | None, test_level: float, n_draws: int,
-                   max_sections: int, criterion: str, n_folds: int,
-                   alpha: float, unseen: str, into: str, max_rounds: int,
-                   segment_min_length_ft: float, seed: int
-                   ) -> tuple[dict[str, Any], dict[str, Any]]:
+def _find_sections(counts: np.ndarray, traj: pd.DataFrame, opts: SectionsOptions,
+                   road: tuple[float, float]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The method-specific part of :func:`sections_run`: (result dict, config dict)."""
+    method, atom, seed, unseen = opts.method, opts.atom, opts.seed, opts.unseen
+    epsilon, delta, max_rounds, into = opts.epsilon, opts.delta, opts.max_rounds, opts.into
+    min_length_ft, min_support = opts.min_length_ft, opts.min_support
+    test_level, n_draws = opts.test_level, opts.n_draws
+    max_sections, criterion, n_folds = opts.max_sections, opts.criterion, opts.n_folds
+    alpha, segment_min_length_ft = opts.alpha, opts.segment_min_length_ft
     S, A = counts.shape[1:]
     y = traj["y"].to_numpy(np.float64)
     state = traj["state"].to_numpy()

@@ -23,7 +23,7 @@ cars are recorded while y < 1600 ft and simulated (unrecorded) on to 2400 ft.
   need be).  The lane-6 car behind a merging car gets it as its new leader, so its gap drops
   and its relvel jumps, as on I-80.  After merging ramp cars are lane-6 cars.
 
-True model (DESIGN.md "Model", thesis Ch. 4): section m has a reward ``R_m[s, :]`` on the
+True model (docs/design.md "Model", thesis Ch. 4): section m has a reward ``R_m[s, :]`` on the
 simplex built from a car-following preference (:func:`desired_accel`, :func:`true_reward`),
 a rationality ``c_m``, ``Q_m`` the optimal Q of (T, R_m, gamma = 0.99) with T the sampled
 transition model from uniform-in-cell starts (Fig 2.5), and ``pi_m = softmax(c_m Q_m)``.
@@ -58,7 +58,8 @@ from mergeirl.dynamics import DEFAULT_SAMPLES, kinematic_step_scalar, transition
 from mergeirl.errors import InputError
 from mergeirl.io import write_bytes, write_json, write_parquet
 from mergeirl.mdp import DT, GAMMA
-from mergeirl.statespace import StateSpace, thesis
+from mergeirl.options import OptionError, Options, option
+from mergeirl.statespace import StateSpace
 
 NGSIM_COLUMNS = ("vehicle", "frame", "total_frames", "global_time", "local_x", "local_y",
                  "global_x", "global_y", "length", "width", "v_class", "vel", "acc", "lane",
@@ -155,11 +156,11 @@ def check_sections(sections: Sequence[float]) -> np.ndarray:
     try:
         edges = np.asarray([float(x) for x in sections], dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"--sections: not a list of numbers: {sections!r}") from None
+        raise InputError(f"sections: not a list of numbers: {sections!r}") from None
     if edges.size < 2:
-        raise InputError(f"--sections: need at least 2 numbers, got {edges.tolist()}")
+        raise InputError(f"sections: need at least 2 numbers, got {edges.tolist()}")
     if not np.all(np.isfinite(edges)) or np.any(np.diff(edges) <= 0):
-        raise InputError(f"--sections: must be finite and strictly increasing, got {edges.tolist()}")
+        raise InputError(f"sections: must be finite and strictly increasing, got {edges.tolist()}")
     return edges
 
 
@@ -169,8 +170,35 @@ def parse_sections(text: str) -> np.ndarray:
     try:
         values = [float(p) for p in parts]
     except ValueError:
-        raise InputError(f"--sections: not a comma-separated list of numbers: {text!r}") from None
+        raise InputError(f"sections: not a comma-separated list of numbers: {text!r}") from None
     return check_sections(values)
+
+
+@dataclass(frozen=True)
+class SimulateOptions(Options):
+    """The simulator's settings (``mergeirl simulate``; :func:`simulate`'s keywords)."""
+
+    TABLE = "simulate"
+
+    seed: int = option(0, ge=0, help="seed of every random draw")
+    n_vehicles: int = option(1500, ge=2, flag="--vehicles", metavar="N",
+                             help="vehicles that drive in lane 6, merged ramp cars included "
+                                  "(the default is about the thesis's data)")
+    sections: str = option(",".join(f"{v:g}" for v in DEFAULT_SECTIONS), metavar="Y0,Y1,...",
+                           help="section edges in ft, increasing")
+    single_policy: bool = option(False, help="one reward and policy for the whole road")
+    statespace: str = option("thesis", metavar="NAME|FILE.toml",
+                             help="state space: thesis, fine, or a TOML file of bin edges")
+
+    def check(self) -> None:
+        try:
+            parse_sections(self.sections)
+        except InputError as exc:
+            raise OptionError("sections", str(exc).split(": ", 1)[-1]) from None
+
+    def edges(self) -> np.ndarray:
+        """The section edges (ft) of ``sections``."""
+        return parse_sections(self.sections)
 
 
 def section_styles(n_sections: int) -> list[TaskStyle]:
@@ -654,26 +682,30 @@ def _negative_gaps(frames: pd.DataFrame) -> int:
     return int(((j["space_headway"] - j["lead_length"]) < 0).sum())
 
 
-def simulate(*, seed: int = 0, n_vehicles: int = 1500,
-             sections: Sequence[float] = DEFAULT_SECTIONS, single_policy: bool = False,
-             statespace: StateSpace | None = None, progress: bool = False) -> Simulation:
+def simulate(*, options: SimulateOptions | None = None, sections: Sequence[float] | None = None,
+             statespace: StateSpace | None = None, progress: bool = False,
+             **overrides: Any) -> Simulation:
     """Simulate lane-6 traffic with a merging on-ramp; see the module docstring.
 
-    ``n_vehicles`` counts every vehicle that drives in lane 6, merged ramp cars included
-    (a share ``RAMP_SHARE`` of them comes from the ramp).  ``sections`` are the section
-    edges (ft); ``single_policy`` uses one reward and policy for the whole road
-    ``[sections[0], sections[-1]]``.  Every random draw comes from ``seed``.
+    The settings are ``options`` (default :class:`SimulateOptions`'s) with ``overrides``
+    (``seed``, ``n_vehicles``, ``single_policy``, ...) replacing them; a bad value raises
+    InputError naming the option.  ``n_vehicles`` counts every vehicle that drives in lane
+    6, merged ramp cars included (a share ``RAMP_SHARE`` of them comes from the ramp).
+    ``sections`` are the section edges (ft; default: the record's); ``single_policy`` uses
+    one reward and policy for the whole road ``[sections[0], sections[-1]]``.  ``statespace``
+    (default: the record's, the thesis's) discretises car A's frames.  Every random draw
+    comes from ``seed``.
     """
-    ss = statespace if statespace is not None else thesis()
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise InputError(f"--seed: must be a whole number >= 0, got {seed!r}")
-    edges = check_sections(sections)
-    try:
-        n_vehicles = int(n_vehicles)
-    except (TypeError, ValueError):
-        raise InputError(f"--vehicles: not a whole number: {n_vehicles!r}") from None
-    if n_vehicles < 2:
-        raise InputError(f"--vehicles: need at least 2 vehicles, got {n_vehicles}")
+    given = {k: int(v) if isinstance(v, np.integer) else v for k, v in overrides.items()}
+    opts = SimulateOptions.make(given, label=str, base=options or SimulateOptions())
+    if statespace is not None:
+        ss = statespace
+    else:
+        from mergeirl.statespace import get as get_statespace
+
+        ss = get_statespace(opts.statespace)
+    seed, n_vehicles, single_policy = opts.seed, opts.n_vehicles, opts.single_policy
+    edges = check_sections(sections) if sections is not None else opts.edges()
     if single_policy:
         edges = np.array([edges[0], edges[-1]])
     bounds = np.column_stack([edges[:-1], edges[1:]])

@@ -145,7 +145,7 @@ class SparseT:
         k_ptr, l_pos, l_row, u_ptr, u_pos, u_col, upd_ptr, upd_pos = [0], [], [], [0], [], [], [0], []
         for j in range(S):
             below = np.nonzero(P[j + 1:, j])[0] + j + 1
-            right = np.nonzero(P[j, j + 1:])[0] + j + 1
+            right = np.nonzero(P[j, j + 1:])[0] + j + 1  # type: ignore[assignment]
             u_pos.extend(posmap[j, right].tolist())
             u_col.extend(right.tolist())
             u_ptr.append(len(u_pos))

@@ -211,7 +211,8 @@ class StateSpace:
             raise InputError(f"state space: unknown keys {sorted(unknown)}")
         base = thesis()
         kw: dict[str, Any] = {k: d.get(k, getattr(base, k)) for k in known if k != "name"}
-        return cls(**{k: (tuple(v) if k.endswith("_range") else v) for k, v in kw.items()},
+        return cls(**{k: (tuple(v) if k.endswith("_range") else v)  # type: ignore[arg-type]
+                      for k, v in kw.items()},
                    name=str(d.get("name", "custom")))
 
 

@@ -1,4 +1,4 @@
-"""Tasks and their data: which car-A frames feed which section's reward (DESIGN.md, "Tasks").
+"""Tasks and their data: which car-A frames feed which section's reward (docs/design.md, "Tasks").
 
 A frame belongs to the section ``[lo, hi)`` that holds its road position y; frames
 outside every section feed no task.  A trajectory that crosses a section bound is cut

@@ -9,11 +9,13 @@ HELP = "simulate three-section traffic with known rewards and run the whole pipe
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mergeirl.inference.options import METHODS
+
     parser.add_argument("--run", metavar="DIR", default="runs/demo",
                         help="run folder (default runs/demo); the data go to DIR/data")
     parser.add_argument("--seed", type=int, default=None,
-                        help="seed of the simulation and every stage (default 0)")
-    parser.add_argument("--method", choices=("mcmc", "lw"), default=None,
+                        help="seed of the simulation and every stage, at least 0 (default 0)")
+    parser.add_argument("--method", choices=METHODS, default=None,
                         help="inference method (default mcmc: NUTS over log-Gamma rewards; see its R-hat)")
     parser.add_argument("--vehicles", type=int, default=None, metavar="N",
                         help="simulated lane-6 vehicles (default: the simulator's)")
@@ -22,17 +24,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from mergeirl.config import load_config
-    from mergeirl.errors import InputError
+    from mergeirl.config import load_config, set_seed
     from mergeirl.inference.lw import LowESSWarning
     from mergeirl.pipeline import demo
+    from mergeirl.simulate import SimulateOptions
 
     # the pipeline prints the infer stage's warning as one line; not the warnings module's copy
     warnings.simplefilter("ignore", LowESSWarning)
 
-    if args.vehicles is not None and args.vehicles < 2:
-        raise InputError(f"--vehicles: need at least 2, got {args.vehicles}")
+    if args.vehicles is not None:  # checked here, before anything is written
+        SimulateOptions.make({"n_vehicles": args.vehicles}, label=SimulateOptions.flag_of)
+    cfg = load_config(args.config)
+    if args.seed is not None:
+        set_seed(cfg, args.seed, name="--seed")  # checked here, before anything is written
     report = demo(args.run, seed=args.seed, method=args.method, n_vehicles=args.vehicles,
-                  config=load_config(args.config), progress=not args.quiet)
+                  config=cfg, progress=not args.quiet)
     print(report)
     return 0

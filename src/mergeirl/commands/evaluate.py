@@ -12,13 +12,12 @@ HELP = "score the model on held-out vehicles against uniform, empirical and pool
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mergeirl.evaluate import EvaluateOptions
+    from mergeirl.inference.options import METHODS
+
     parser.add_argument("run", metavar="RUN", help="run folder (after extract, sections, infer)")
-    parser.add_argument("--truth", metavar="FILE", default=None,
-                        help="truth.json of simulated data: adds policy and section-bound errors")
-    parser.add_argument("--fraction", type=float, default=0.2,
-                        help="fraction of vehicles held out (default 0.2)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the held-out split (default 0)")
-    parser.add_argument("--method", choices=("mcmc", "lw"), default=None,
+    EvaluateOptions.add_arguments(parser)
+    parser.add_argument("--method", choices=METHODS, default=None,
                         help="inference method of the refits (default: the run's, else mcmc)")
     parser.add_argument("--keep-sections", action="store_true",
                         help="score with the run's sections as they are (found on all vehicles, "
@@ -28,14 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from mergeirl.evaluate import evaluate_run
+    from mergeirl.evaluate import EvaluateOptions, evaluate_run
 
-    if not 0.0 < args.fraction < 1.0:
-        raise InputError(f"--fraction: must be between 0 and 1, got {args.fraction}")
-    if args.truth is not None and not Path(args.truth).is_file():
-        raise InputError(f"{args.truth}: truth file not found")
-    out = evaluate_run(args.run, truth=args.truth, fraction=args.fraction, seed=args.seed,
-                       method=args.method, progress=not args.quiet,
+    options = EvaluateOptions.from_args(args)
+    if options.truth is not None and not Path(options.truth).is_file():
+        raise InputError(f"--truth: {options.truth}: file not found")
+    out = evaluate_run(args.run, options=options, method=args.method, progress=not args.quiet,
                        keep_sections=args.keep_sections)
     print(json.dumps({"heldout": out["heldout"], "accuracy": out["accuracy"]}, indent=2,
                      default=str))

@@ -10,19 +10,12 @@ HELP = "read NGSIM files; write car A's trajectories, the MDP and extract.json t
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mergeirl.extract import ExtractOptions
+
     parser.add_argument("inputs", nargs="+", metavar="INPUT",
                         help="NGSIM native text or combined csv files (.gz allowed)")
     parser.add_argument("--run", required=True, metavar="DIR", help="run folder to write")
-    parser.add_argument("--lane", type=int, default=6, help="car A's lane (default 6)")
-    parser.add_argument("--location", default="i-80",
-                        help="Location kept from a combined csv (default i-80)")
-    parser.add_argument("--statespace", default="thesis", metavar="NAME|FILE.toml",
-                        help="thesis (default), fine, or a TOML file of bin edges")
-    parser.add_argument("--default-length", type=float, default=14.0, metavar="FT",
-                        help="leader length used where NGSIM gives 0 (default 14 ft)")
-    parser.add_argument("--samples", type=int, default=1000,
-                        help="transition-model samples per state and action (default 1000)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the transition model")
+    ExtractOptions.add_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -42,13 +35,11 @@ def summary_table(s: dict[str, Any]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from mergeirl.extract import extract_run
+    from mergeirl.extract import ExtractOptions, extract_run
     from mergeirl.runfolder import EXTRACT_JSON
 
-    summary = extract_run(args.inputs, args.run, lane=args.lane, location=args.location,
-                          statespace=args.statespace, default_length=args.default_length,
-                          n_samples=args.samples, seed=args.seed,
-                          progress=not args.no_progress)
+    options = ExtractOptions.from_args(args)
+    summary = extract_run(args.inputs, args.run, options=options, progress=not args.no_progress)
     print(summary_table(summary))
     print(Path(args.run) / EXTRACT_JSON)
     return 0

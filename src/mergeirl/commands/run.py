@@ -4,20 +4,26 @@ from __future__ import annotations
 
 import argparse
 import warnings
+from pathlib import Path
+
+from mergeirl.errors import InputError
 
 HELP = "run every stage on NGSIM files with one TOML config (defaults: the thesis's)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mergeirl.inference.options import METHODS
+
     parser.add_argument("inputs", nargs="+", metavar="INPUT",
                         help="NGSIM native text or combined csv files")
     parser.add_argument("--run", required=True, metavar="DIR", help="run folder to write")
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="TOML config ([extract], [sections], [infer], [evaluate], [report]); "
                              "the resolved one is written to DIR/config.toml")
-    parser.add_argument("--method", choices=("mcmc", "lw"), default=None,
+    parser.add_argument("--method", choices=METHODS, default=None,
                         help="inference method (default: the config's, mcmc)")
-    parser.add_argument("--seed", type=int, default=None, help="seed of every stage (default 0)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of every stage, at least 0 (default: the config's, 0)")
     parser.add_argument("--truth", metavar="FILE", default=None,
                         help="truth.json of simulated data, for the evaluation")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
@@ -31,9 +37,12 @@ def main(args: argparse.Namespace) -> int:
     # the pipeline prints the infer stage's warning as one line; not the warnings module's copy
     warnings.simplefilter("ignore", LowESSWarning)
 
+    # every option is checked here, before the run folder or its config.toml is written
+    if args.truth is not None and not Path(args.truth).is_file():
+        raise InputError(f"--truth: {args.truth}: file not found")
     cfg = load_config(args.config, {"infer.method": args.method, "evaluate.truth": args.truth})
     if args.seed is not None:
-        set_seed(cfg, args.seed)
+        set_seed(cfg, args.seed, name="--seed")
     out = run_pipeline(args.inputs, args.run, cfg, progress=not args.quiet)
     print(out["report"])
     return 0

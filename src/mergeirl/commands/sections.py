@@ -5,42 +5,14 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from mergeirl.errors import InputError
-
 HELP = "find the task sections (split-merge or optimal segmentation) and write sections.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from mergeirl.sections import DELTA, EPSILON, MIN_LENGTH_FT, N_DRAWS, TEST_LEVEL
+    from mergeirl.sections import SectionsOptions
 
     parser.add_argument("run", metavar="RUN", help="run folder (with trajectories.parquet, mdp.json)")
-    parser.add_argument("--method", choices=("splitmerge", "segment"), default="splitmerge",
-                        help="thesis split-merge clustering (default) or optimal segmentation")
-    parser.add_argument("--epsilon", type=float, default=EPSILON,
-                        help=f"split-merge: split threshold (default {EPSILON})")
-    parser.add_argument("--delta", type=float, default=DELTA,
-                        help=f"split-merge: merge threshold (default {DELTA})")
-    parser.add_argument("--unseen", choices=("drop", "zero", "pairs"), default="drop",
-                        help="split-merge: how Eq 3.1 treats states unseen on one side (default drop)")
-    parser.add_argument("--min-length", type=float, default=MIN_LENGTH_FT, metavar="FT",
-                        help=f"split-merge adjustment: shortest section (default {MIN_LENGTH_FT:g} ft)")
-    parser.add_argument("--min-support", type=int, default=None, metavar="N",
-                        help="split-merge adjustment: fewest state-action pairs "
-                             "(default n_states * n_actions)")
-    parser.add_argument("--test-level", type=float, default=TEST_LEVEL, metavar="P",
-                        help="split-merge adjustment: merge neighbours whose vehicle-resampling "
-                             f"test p-value is above P (default {TEST_LEVEL}; 0: off)")
-    parser.add_argument("--draws", type=int, default=N_DRAWS, metavar="B",
-                        help=f"split-merge adjustment: null draws per test (default {N_DRAWS})")
-    parser.add_argument("--max-sections", type=int, default=8, metavar="K",
-                        help="segment: largest number of sections tried (default 8)")
-    parser.add_argument("--segment-min-length", type=float, default=0.0, metavar="FT",
-                        help="segment: shortest section allowed (default 0: no constraint)")
-    parser.add_argument("--criterion", choices=("heldout", "bic"), default="heldout",
-                        help="segment: how the number of sections is chosen (default heldout)")
-    parser.add_argument("--folds", type=int, default=5,
-                        help="segment: vehicle folds for the held-out score (default 5)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the fold assignment")
+    SectionsOptions.add_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -93,18 +65,11 @@ def format_result(res: dict[str, Any]) -> str:
 
 def main(args: argparse.Namespace) -> int:
     from mergeirl.runfolder import SECTIONS_JSON, require_run
-    from mergeirl.sections import sections_run
+    from mergeirl.sections import SectionsOptions, sections_run
 
-    if args.folds < 2:
-        raise InputError(f"--folds: must be at least 2, got {args.folds}")
+    options = SectionsOptions.from_args(args)
     run = require_run(args.run)
-    res = sections_run(run, method=args.method, epsilon=args.epsilon, delta=args.delta,
-                       unseen=args.unseen, min_length_ft=args.min_length,
-                       min_support=args.min_support, test_level=args.test_level,
-                       n_draws=args.draws, max_sections=args.max_sections,
-                       criterion=args.criterion, n_folds=args.folds,
-                       segment_min_length_ft=args.segment_min_length, seed=args.seed,
-                       progress=not args.quiet)
+    res = sections_run(run, options=options, progress=not args.quiet)
     print(format_result(res))
     print(run / SECTIONS_JSON)
     return 0

@@ -1,53 +1,153 @@
-"""Posterior inference for the hierarchical multitask IRL model (thesis Ch. 4 and beyond).
+"""Posterior inference: reward models and the algorithms that fit them (thesis Ch. 4 and beyond).
 
-Two methods share one interface:
+Models and methods (``model``/``method`` of :class:`~mergeirl.inference.options.InferOptions`):
 
-* ``"lw"`` -- the thesis's likelihood weighting from the prior (Figs 4.4-4.6), streamed
-  (:mod:`mergeirl.inference.lw`);
-* ``"mcmc"`` -- a sampler whose chains mix on what the data identify
-  (:mod:`mergeirl.inference.mcmc`), the default.
+* the thesis's model (:mod:`mergeirl.inference.thesis`) by likelihood weighting from the
+  prior (``method="lw"``, Figs 4.4-4.6; :mod:`mergeirl.inference.lw`) or by NUTS
+  (``method="mcmc"``; :mod:`mergeirl.inference.thesis.mcmc` over the shared driver
+  :mod:`mergeirl.inference.nuts`).
 
-``fit`` works on arrays (a notebook user, or ``evaluate`` refitting on training vehicles);
-``infer_run`` reads and writes a run folder.  Both results expose ``policy``,
-``policy_mean``, ``reward_mean`` (tasks x states x actions), ``c_mean`` (tasks) and
-``summary()``.
+The algorithms: :mod:`.lw` (likelihood weighting, streamed and checkpointed), :mod:`.nuts`
+(one NUTS driver for every model), :mod:`.diagnostics` (R-hat, ESS, E-BFMI, face pattern),
+:mod:`.compare` (held-out comparison of numbers of sections), :mod:`.backends` (where work
+runs).  :func:`fit` works on arrays (a notebook user, or ``evaluate`` refitting on training
+vehicles); :func:`infer_run` reads and writes a run folder (the ``infer`` command, ``run``
+and ``demo``).  Every result has the interface of :class:`~.result.Posterior`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mergeirl.errors import InputError
+from mergeirl.inference.options import (
+    DEFAULT_METHOD,
+    DEFAULT_MODEL,
+    METHODS,
+    MODELS,
+    InferOptions,
+)
+from mergeirl.inference.result import Posterior, write_posterior
 from mergeirl.mdp import MDP
 
-METHODS = ("mcmc", "lw")
-DEFAULT_METHOD = "mcmc"
+__all__ = ["DEFAULT_METHOD", "DEFAULT_MODEL", "METHODS", "MODELS", "InferOptions", "Posterior",
+           "fit", "infer_run", "resolve"]
 
 
-def fit(method: str, N: np.ndarray, n_traj: np.ndarray, mdp: MDP, **options: Any) -> Any:
-    """Fit the model to per-task counts ``N`` (M, S, A) with ``method`` in :data:`METHODS`."""
-    if method == "lw":
-        from mergeirl.inference import lw
+def resolve(options: InferOptions | None = None, **overrides: Any) -> InferOptions:
+    """``options`` (default: the defaults) with ``overrides``: ``model``, ``method``,
+    ``seed`` or any option of the chosen method's record; an option of another method, or
+    no option at all, raises InputError naming it."""
+    base = options or InferOptions()
+    top: dict[str, Any] = {k: overrides.pop(k) for k in ("model", "method", "seed")
+                           if k in overrides}
+    opts = InferOptions.make(top, base=base)
+    if overrides:
+        record = opts.method_options()
+        sub = type(record).make(overrides, base=record,  # type: ignore[attr-defined]
+                                label=lambda name: f"infer.{opts.method}.{name}")
+        opts = dataclasses.replace(opts, **{opts.method: sub})  # type: ignore[arg-type]
+    return opts
 
-        return lw.fit(N, n_traj, mdp, **options)
-    if method == "mcmc":
-        from mergeirl.inference import mcmc
 
-        return mcmc.fit(N, n_traj, mdp, **options)
-    raise InputError(f"unknown inference method {method!r} (choose {', '.join(METHODS)})")
+def _fit_lw(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, opts: InferOptions, *,
+            progress: bool, checkpoint: Path | None, restart: bool) -> Posterior:
+    from mergeirl.inference import lw
+
+    o = opts.lw
+    return lw.fit(N, n_traj, mdp, samples=o.samples, seed=opts.seed, proposal=o.proposal,
+                  divide=o.divide, c_free=o.c_free, eta_alpha=o.eta_alpha, eta_beta=o.eta_beta,
+                  block_size=o.block_size, threads=o.threads,
+                  checkpoint_every=o.checkpoint_every, workers=o.workers,
+                  scheduler=o.scheduler, checkpoint=checkpoint, restart=restart,
+                  progress=progress)
 
 
-def infer_run(run: Path | str, method: str = DEFAULT_METHOD, **options: Any) -> dict[str, Any]:
-    """Run inference on a run folder; writes ``posterior.npz`` and ``summary.json``."""
-    if method == "lw":
-        from mergeirl.inference import lw
+def _fit_thesis_mcmc(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, opts: InferOptions, *,
+                     progress: bool, checkpoint: Path | None, restart: bool) -> Posterior:
+    from mergeirl.inference.thesis import mcmc
 
-        return lw.lw_run(run, **options)
-    if method == "mcmc":
-        from mergeirl.inference import mcmc
+    return mcmc.fit(N, n_traj, mdp, opts.mcmc, seed=opts.seed, progress=progress)
 
-        return mcmc.mcmc_run(run, **options)
-    raise InputError(f"unknown inference method {method!r} (choose {', '.join(METHODS)})")
+
+# (model, method) -> the function that fits it
+FITTERS: dict[tuple[str, str], Callable[..., Posterior]] = {
+    ("thesis", "lw"): _fit_lw,
+    ("thesis", "mcmc"): _fit_thesis_mcmc,
+}
+
+
+def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: InferOptions | None = None, *,
+        progress: bool = True, checkpoint: Path | str | None = None, restart: bool = False,
+        **overrides: Any) -> Posterior:
+    """Fit ``options.model`` by ``options.method`` to per-task counts ``N`` (M, S, A) and
+    trajectory pieces ``n_traj`` (M,); ``overrides`` as in :func:`resolve`
+    (``fit(N, n_traj, mdp, method="lw", samples=10_000)``).  ``checkpoint``/``restart``:
+    likelihood weighting's resumable state (:func:`mergeirl.inference.lw.fit`)."""
+    opts = resolve(options, **overrides)
+    fitter = FITTERS[(opts.model, opts.method)]
+    return fitter(N, n_traj, mdp, opts, progress=progress,
+                  checkpoint=Path(checkpoint) if checkpoint is not None else None,
+                  restart=restart)
+
+
+def compare_options(opts: InferOptions) -> InferOptions | None:
+    """The cheaper fits of the model comparison (None: the method has none)."""
+    if opts.method != "mcmc" or not opts.mcmc.compare:
+        return None
+    m = opts.mcmc
+    return dataclasses.replace(opts, mcmc=dataclasses.replace(
+        m, chains=1, warmup=m.compare_warmup, draws=m.compare_draws, compare=False,
+        workers=None, scheduler=None))
+
+
+def infer_run(run: Path | str, options: InferOptions | None = None, *, progress: bool = True,
+              restart: bool = False, **overrides: Any) -> dict[str, Any]:
+    """The ``infer`` stage on a run folder: fit the model to the run's sections, compare
+    numbers of sections (samplers), write ``posterior.npz`` and ``summary.json``; returns the
+    summary (with ``posterior``, the file's path).
+
+    Reads the trajectories, the MDP and the section bounds (the whole road as one task when
+    there is no sections.json).  Likelihood weighting checkpoints to ``RUN/lw_checkpoint.npz``
+    and resumes from it (``restart`` discards it).
+    """
+    from mergeirl import runfolder as rf
+    from mergeirl.inference.compare import compare_sections
+    from mergeirl.inference.lw import CHECKPOINT_NAME
+    from mergeirl.tasks import task_counts
+
+    opts = resolve(options, **overrides)
+    run = rf.require_run(run)
+    traj = rf.load_trajectories(run)
+    mdp = rf.load_mdp(run)
+    bounds = rf.load_bounds(run)
+    N, n_traj = task_counts(traj, bounds, mdp.n_states, mdp.n_actions)
+    if N.sum() == 0:
+        raise InputError(f"{run}: no car-A frames inside the sections {bounds.tolist()}")
+    result = fit(N, n_traj, mdp, opts, progress=progress, restart=restart,
+                 checkpoint=run / CHECKPOINT_NAME if opts.method == "lw" else None)
+    extra: dict[str, Any] = {}
+    cheap = compare_options(opts)
+    if cheap is not None:
+        t0 = time.perf_counter()
+
+        def fit_policy(Nk: np.ndarray, nk: np.ndarray) -> np.ndarray:
+            return np.asarray(fit(Nk, nk, mdp, cheap, progress=progress).policy_mean)
+
+        mc = compare_sections(traj, mdp, fit_policy, extra={len(bounds): bounds},
+                              seed=opts.seed)
+        mc["sampler"] = {"chains": cheap.mcmc.chains, "warmup": cheap.mcmc.warmup,
+                         "draws": cheap.mcmc.draws}
+        mc["seconds"] = time.perf_counter() - t0
+        extra["model_comparison"] = mc
+    from mergeirl.inference.netcdf import VehicleCounts
+
+    vehicles = VehicleCounts.of(traj, bounds, mdp.n_states, mdp.n_actions)
+    return write_posterior(run, result, bounds=bounds, N=N, n_traj=n_traj, extra=extra,
+                           vehicles=vehicles)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from mergeirl.errors import InputError
 from mergeirl.io import read_json, write_bytes, write_text
+from mergeirl.options import Options, option
 from mergeirl.report import figures as F
 from mergeirl.report import html as H
 from mergeirl.runfolder import (
@@ -38,7 +40,7 @@ from mergeirl.runfolder import (
 from mergeirl.statespace import StateSpace, thesis
 from mergeirl.tasks import check_bounds, section_of, task_counts
 
-__all__ = ["report_run", "EXTERNAL_RESOURCE"]
+__all__ = ["report_run", "ReportOptions", "EXTERNAL_RESOURCE"]
 
 # What a self-contained page must not hold: a src/href (or CSS url()) that reaches the network.
 EXTERNAL_RESOURCE = re.compile(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:)?//|url\(\s*["']?\s*(?:https?:)?//""",
@@ -97,13 +99,29 @@ def _say(progress: bool, msg: str) -> None:
         sys.stderr.write(msg + "\n")
 
 
-def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = None,
-               progress: bool = True) -> Path:
+@dataclass(frozen=True)
+class ReportOptions(Options):
+    """``[report]``: how the figures are drawn."""
+
+    TABLE = "report"
+
+    dpi: int = option(110, ge=1, le=1200, help="figure resolution in dots per inch")
+    merge_section: int | None = option(None, ge=0, metavar="M",
+                                       help="section drawn by gap block (Fig 4.11; unset: "
+                                            "the one holding 640 ft)")
+
+
+def report_run(run: Path | str, *, options: ReportOptions | None = None, progress: bool = True,
+               **overrides: Any) -> Path:
     """Write ``report.html`` (and the PNGs beside it) for the run folder; return its path.
 
-    ``merge_section`` picks the section drawn by gap block (Fig 4.11); default: the one
-    holding 640 ft, the middle of the thesis's merge section.
+    The settings are ``options`` (default :class:`ReportOptions`'s) with ``overrides``
+    (``dpi``, ``merge_section``) replacing them; a bad value raises InputError naming the
+    option.  ``merge_section`` picks the section drawn by gap block (Fig 4.11); default:
+    the one holding 640 ft, the middle of the thesis's merge section.
     """
+    opts = ReportOptions.make(overrides, label=str, base=options or ReportOptions())
+    dpi, merge_section = opts.dpi, opts.merge_section
     run = require_run(run)
     t0 = time.perf_counter()
     ss = _statespace(run)
@@ -228,14 +246,14 @@ def report_run(run: Path | str, *, dpi: int = 110, merge_section: int | None = N
         body = _diagnostics(summary)
         traces = _chain_traces(post, summary, len(bounds))
         if traces:
-            from mergeirl.inference.mcmc import FACE_RHO
+            from mergeirl.inference.diagnostics import FACE_RHO
 
             face_rho = (summary.get("diagnostics") or {}).get("face_rho", FACE_RHO)
             body += fig(F.chain_traces(traces, names), "mcmc_traces", "MCMC traces",
                         "Every chain's draws of c and, where recorded, of the number of rewards "
                         f"at the face of their simplex (rho < {face_rho:g}), per "
                         "section, with split R-hat.  Chains that mix overlap; chains at "
-                        "different levels have not converged (README, 'What mixes and what "
+                        "different levels have not converged (docs/inference.md, 'What mixes and what "
                         "does not').")
     else:
         body = H.note("No summary.json: run `mergeirl infer`.")

@@ -106,7 +106,7 @@ def matrices(arrays: np.ndarray, names: Sequence[str], ss: StateSpace, title: st
     n = arrays.shape[0]
     width = 1.8 + 1.5 * n
     fig = Figure(figsize=(width, 9))
-    axes = np.atleast_1d(fig.subplots(1, n, sharey=True))
+    axes = np.atleast_1d(fig.subplots(1, n, sharey=True))  # type: ignore[call-overload]
     fig.subplots_adjust(left=1.2 / width, right=1 - 0.7 / width, top=0.93, bottom=0.1, wspace=0.12)
     im = None
     for k, ax in enumerate(axes):
@@ -168,7 +168,7 @@ def runs_side_by_side(runs: Sequence[tuple[str, np.ndarray]], bounds: np.ndarray
     label = 0.9  # inches for the gap labels left of the first group
     fig = Figure(figsize=(label + group * M, 8.5))
     ratios = [label + group] + [group] * (M - 1)
-    subs = np.atleast_1d(fig.subfigures(1, M, wspace=0.0, width_ratios=ratios))
+    subs = np.atleast_1d(fig.subfigures(1, M, wspace=0.0, width_ratios=ratios))  # type: ignore[arg-type]
     names = section_names(np.asarray(bounds))
     for m, sub in enumerate(subs):
         axes = np.atleast_1d(sub.subplots(1, R, sharey=True))
@@ -177,7 +177,7 @@ def runs_side_by_side(runs: Sequence[tuple[str, np.ndarray]], bounds: np.ndarray
         if m > 0:
             axes[0].set_yticks([])
         sub.suptitle(names[m].replace("\n", " "), fontsize=8, y=0.96)
-        for r, (label, pol) in enumerate(runs):
+        for r, (label, pol) in enumerate(runs):  # type: ignore[assignment]
             ax = axes[r]
             ax.imshow(_shown(np.asarray(pol)[m], None if seen is None else seen[m]),
                       aspect="auto", cmap=_cmap(), vmin=0, vmax=1,

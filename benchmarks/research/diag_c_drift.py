@@ -1,7 +1,7 @@
 """Where is c?  An exact gradient-free kernel from NUTS's start ends far from NUTS's c.
 
 Research diagnostic for issue 5 (not a shipped sampler).  It targets the same density as
-``mergeirl.inference.mcmc`` (policy logits, ``c = c_min(ell) + exp(u)``, the
+the policy-logit chart, ``mergeirl.inference.thesis.logits`` (policy logits, ``c = c_min(ell) + exp(u)``, the
 ``|det(I - gamma P_greedy)|`` factor left out) with moves that need no gradients:
 
 * per state row, an independence proposal ``pi ~ Dirichlet(N[s] + 1/2)`` and a random walk
@@ -22,7 +22,7 @@ both report are those of where the chains happen to be, not yet the posterior's.
 ``u`` and ``log alpha`` ranges are truncated at ``U_MIN`` and ``LOG_ALPHA_MIN``, where
 ``exp`` underflows.
 
-    .venv/bin/python benchmarks/diag_c_drift.py [--sweeps 3000] > c_drift.json
+    .venv/bin/python benchmarks/research/diag_c_drift.py [--sweeps 3000] > c_drift.json
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from pathlib import Path
 import numba as nb
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # benchmarks/: bench_mcmc
 
 # c - c_min >= exp(U_MIN): below it exp(u) underflows (a documented truncation of the u range)
 U_MIN = -700.0
@@ -337,7 +337,7 @@ def run_chain(data, chain, sweeps, every, seed0=0, n_sparse=20, floor_sig=0.05, 
     rng = np.random.default_rng(np.random.SeedSequence(seed0, spawn_key=(chain, 1)))
     ell = data["mu"] + 0.1 * rng.normal(size=data["mu"].shape)
     ell -= ell.mean(2, keepdims=True)
-    from mergeirl.inference.mcmc import inverse_bellman_d
+    from mergeirl.inference.thesis.model import inverse_bellman_d
 
     L = ell.max(2)
     D = inverse_bellman_d(ell, T, K0, g)
@@ -387,7 +387,8 @@ def run_chain(data, chain, sweeps, every, seed0=0, n_sparse=20, floor_sig=0.05, 
 
 def main() -> int:
     from bench_mcmc import prepare
-    from mergeirl.inference import mcmc
+    from mergeirl.inference.options import MCMCOptions
+    from mergeirl.inference.thesis import mcmc
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweeps", type=int, default=3000)
@@ -396,8 +397,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         _, mdp, _, N, n_traj = prepare(Path(d), "three", 0, False)
         true_c = json.loads((Path(d) / "three-data" / "truth.json").read_text()).get("c")
-    data = mcmc._prepare(N, n_traj, mdp, mcmc.MCMCConfig())
-    out = {"command": " ".join(["benchmarks/diag_c_drift.py", *sys.argv[1:]]), "true_c": true_c}
+    data = mcmc.prepare(N, n_traj, mdp, MCMCOptions())
+    out = {"command": " ".join(["benchmarks/research/diag_c_drift.py", *sys.argv[1:]]), "true_c": true_c}
     nuts = mcmc.fit(N, n_traj, mdp, seed=0, progress=False)
     out["nuts_c_mean_per_chain"] = np.round(nuts.c_trace.mean(axis=1), 2).tolist()
     out["mwg"] = [run_chain(data, chain, args.sweeps, 500) for chain in range(args.chains)]

@@ -1,6 +1,6 @@
 """Why NUTS in the log-reward chart takes tiny steps: greedy switches at sticky states.
 
-    .venv/bin/python benchmarks/diag_greedy_stiffness.py [--pilot 150] [--step 0.02] > stiff.json
+    .venv/bin/python benchmarks/research/diag_greedy_stiffness.py [--pilot 150] [--step 0.02] > stiff.json
 
 Prints one JSON object (about 1.5 minutes).  On the bench's simulated thesis-size data
 (3 sections) it measures:
@@ -40,10 +40,11 @@ from pathlib import Path
 import numpy as np
 from scipy.special import logsumexp
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # benchmarks/: bench_mcmc
 
 from bench_mcmc import prepare  # noqa: E402
-from mergeirl.inference import logreward, mcmc  # noqa: E402
+from mergeirl.inference import nuts  # noqa: E402
+from mergeirl.inference.thesis import logreward  # noqa: E402
 
 
 def fisher_whitening(target: logreward.Target, x: np.ndarray) -> np.ndarray:
@@ -87,7 +88,7 @@ def fisher_whitening(target: logreward.Target, x: np.ndarray) -> np.ndarray:
 
 def pilot(target: logreward.Target, warmup: int, seed: int) -> np.ndarray:
     """The last warm-up position of one NUTS chain in the shipped log-reward chart."""
-    jax = mcmc._jax()
+    jax = nuts.jax_cpu()
     from numpyro.infer import MCMC, NUTS
 
     kernel = NUTS(potential_fn=logreward.numpyro_potential(target), max_tree_depth=6)
@@ -112,7 +113,7 @@ def main() -> int:
     gain = 1.0 / (1.0 - mdp.gamma * self_loop)
     ratio = gain.max(axis=1) / gain.min(axis=1)
     visits = N.sum(axis=(0, 2))
-    out: dict = {"command": " ".join(["benchmarks/diag_greedy_stiffness.py", *sys.argv[1:]]),
+    out: dict = {"command": " ".join(["benchmarks/research/diag_greedy_stiffness.py", *sys.argv[1:]]),
                  "self_loop": {
                      "gamma": float(mdp.gamma),
                      "states_with_a_self_loop_above": {str(t): int((self_loop.max(axis=1) > t).sum())
@@ -120,7 +121,8 @@ def main() -> int:
                      "gain_ratio_quantiles_50_90_99_100": np.quantile(ratio, [0.5, 0.9, 0.99, 1.0]).tolist(),
                      "visited_100_states_with_gain_ratio_above_10": int(((ratio > 10) & (visits >= 100)).sum()),
                  }}
-    target = logreward.Target(N, np.ones(N.shape[0]), mdp, eta_alpha=10.0, eta_beta=5.0)
+    target = logreward.Target(N, np.ones(N.shape[0]), mdp.T, mdp.gamma, eta_alpha=10.0,
+                              eta_beta=5.0)
     lay = target.layout
     nL = lay.M * lay.S * lay.A
     x_ref = pilot(target, args.pilot, args.seed)

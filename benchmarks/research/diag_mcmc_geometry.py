@@ -1,7 +1,8 @@
 """Why NUTS does not mix on the thesis's posterior (issue 5): three controlled experiments.
 
 Prints one JSON object.  On simulated thesis-size 3-section data (the same as
-``bench_mcmc.py``), starting from the whitened empirical policy:
+``bench_mcmc.py``), in the policy-logit chart (:mod:`mergeirl.inference.thesis.logits`),
+starting from the whitened empirical policy:
 
 * ``fixed_c``: c held fixed (1.3 x its value at the start) and only the logits of states
   visited >= 100 times sampled (the rest frozen), so neither the funnel in c nor the free
@@ -19,7 +20,7 @@ Prints one JSON object.  On simulated thesis-size 3-section data (the same as
   integrable spikes |delta|^(2 alpha - 1) where the two smallest rewards tie (delta their
   gap, alpha < 1/2), and NUTS's step size collapses.
 
-    .venv/bin/python benchmarks/diag_mcmc_geometry.py [--skip-collapsed] > geometry.json
+    .venv/bin/python benchmarks/research/diag_mcmc_geometry.py [--skip-collapsed] > geometry.json
 """
 
 from __future__ import annotations
@@ -32,14 +33,17 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # benchmarks/: bench_mcmc
 
 
 def main() -> int:
     from bench_mcmc import prepare
-    from mergeirl.inference import mcmc
+    from mergeirl.inference import nuts
+    from mergeirl.inference.options import MCMCOptions
+    from mergeirl.inference.thesis import logits, mcmc
+    from mergeirl.inference.thesis.model import inverse_bellman_d
 
-    jax = mcmc._jax()
+    jax = nuts.jax_cpu()
     import jax.numpy as jnp
     from jax.scipy.special import gammaln, logsumexp
     from numpyro.diagnostics import split_gelman_rubin
@@ -48,21 +52,24 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         _, mdp, _, N, n_traj = prepare(Path(d), "three", 0, False)
     M, S, A = N.shape
-    data = mcmc._prepare(N, n_traj, mdp, mcmc.MCMCConfig())
-    _, derived = mcmc._build_target(data, False)
-    start = {k: jnp.asarray(v) for k, v in mcmc._init_params(M, S, A).items()}
+    data = mcmc.prepare(N, n_traj, mdp, MCMCOptions())
+    _, derived = logits.target(data, exact_jacobian=False)
+    # the logit chart's start before its jitter (logits.build's init with init_jitter = 0)
+    start = {k: jnp.asarray(v) for k, v in {
+        "z": np.zeros((M, S, A - 1)), "u": np.zeros(M), "log_alpha": np.full(S, np.log(0.1)),
+        "log_beta": np.array(np.log(0.2))}.items()}
     _, c0, _ = derived(start)
     Nj, T, K0 = jnp.asarray(N), jnp.asarray(data["T"]), jnp.asarray(data["K0"])
     mu, B, g = jnp.asarray(data["mu"]), jnp.asarray(data["B"]), float(data["gamma"])
     visits = N.sum(axis=2)
 
     def D_of(ell):
-        return mcmc.inverse_bellman_d(ell, T, K0, g, xp=jnp)
+        return inverse_bellman_d(ell, T, K0, g, xp=jnp)
 
     def dirichlet(log_rho, alpha):
         return jnp.sum(gammaln(A * alpha) - A * gammaln(alpha) + (alpha - 1.0) * log_rho.sum(axis=2))
 
-    out: dict = {"command": "benchmarks/diag_mcmc_geometry.py", "visited_100": (visits >= 100).sum(1).tolist()}
+    out: dict = {"command": "benchmarks/research/diag_mcmc_geometry.py", "visited_100": (visits >= 100).sum(1).tolist()}
 
     # --- fixed c, monitored rows only -------------------------------------------------
     cfix = 1.3 * c0

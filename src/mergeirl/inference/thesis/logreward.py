@@ -1,14 +1,14 @@
 """The thesis's posterior in log-reward coordinates: a smooth chart for NUTS.
 
-Each Dirichlet reward row is written through its Gamma construction (Ch. 4; DESIGN.md
+Each Dirichlet reward row is written through its Gamma construction (Ch. 4; docs/design.md
 "Model"): ``G[m, s, a] ~ Gamma(alpha[s], 1)`` independently and ``rho[m, s, :] = G / sum_a
 G``, so ``rho ~ Dirichlet(alpha[s] 1_A)`` exactly.  The sampled coordinates are
 
 * ``L = log G`` (tasks x states x actions), with prior density ``exp(alpha L - e^L) /
   Gamma(alpha)`` -- smooth everywhere: a reward near the face ``rho = 0`` is a long
   exponential tail (rate alpha) in L, not the integrable spike ``rho^(alpha - 1)`` that
-  stops a sampler in reward or policy-logit coordinates (see :mod:`mergeirl.inference.mcmc`);
-* ``log c`` per task, ``log alpha`` per state and ``log beta`` (priors of DESIGN.md with
+  stops a sampler in reward or policy-logit coordinates (:mod:`mergeirl.inference.thesis.logits`);
+* ``log c`` per task, ``log alpha`` per state and ``log beta`` (priors of docs/design.md with
   their log-Jacobians).
 
 The likelihood is ``sum N log softmax(c Q*(rho))`` with ``Q*`` the optimal Q of ``(T, rho,
@@ -38,8 +38,14 @@ import numpy as np
 from scipy.linalg import solve_banded
 from scipy.special import digamma, gammaln
 
-from mergeirl.mdp import MDP
-from mergeirl.model import log_policy, log_softmax
+from mergeirl.inference.nuts import Density
+from mergeirl.inference.thesis.model import (
+    bellman_k0,
+    inverse_bellman_d,
+    log_policy,
+    log_softmax,
+    smoothed_empirical,
+)
 from mergeirl.solve import as_sparse, solve_exact_batch
 
 
@@ -69,16 +75,16 @@ class Layout:
 class Target:
     """Log posterior and its gradient over the flat log-reward coordinates (module doc)."""
 
-    def __init__(self, N: np.ndarray, weight: np.ndarray, mdp: MDP, *, eta_alpha: float,
-                 eta_beta: float) -> None:
+    def __init__(self, N: np.ndarray, weight: np.ndarray, T: np.ndarray, gamma: float, *,
+                 eta_alpha: float, eta_beta: float) -> None:
         self.N = np.asarray(N, dtype=np.float64)
         self.weight = np.asarray(weight, dtype=np.float64)
         M, S, A = self.N.shape
         self.layout = Layout(M, S, A)
-        self.T = np.asarray(mdp.T, dtype=np.float64)
+        self.T = np.asarray(T, dtype=np.float64)
         self.T_flat = self.T.reshape(S * A, S)
         self.Ts = as_sparse(self.T)
-        self.gamma = float(mdp.gamma)
+        self.gamma = float(gamma)
         self.eta_alpha = float(eta_alpha)
         self.eta_beta = float(eta_beta)
         self.Ns = self.N.sum(axis=2, keepdims=True)
@@ -173,11 +179,9 @@ class Target:
     def start(self, rng: np.random.Generator, *, jitter: float = 0.1, alpha0: float = 0.1,
               c_factor: float = 1.05, floor: float = 1e-8) -> np.ndarray:
         """A start near the smoothed empirical policy: its rewards through the inverse
-        Bellman map (:mod:`mergeirl.inference.mcmc`) at ``c = c_factor c_min``, clipped at
-        ``floor`` where ``c_factor < 1`` makes them negative, as log-Gammas with seeded
-        jitter on L."""
-        from mergeirl.inference.mcmc import bellman_k0, inverse_bellman_d, smoothed_empirical
-
+        Bellman map (:func:`~mergeirl.inference.thesis.model.inverse_bellman_d`) at ``c =
+        c_factor c_min``, clipped at ``floor`` where ``c_factor < 1`` makes them negative, as
+        log-Gammas with seeded jitter on L."""
         lay = self.layout
         ell = np.log(smoothed_empirical(self.N))
         ell -= ell.mean(axis=2, keepdims=True)
@@ -217,47 +221,30 @@ def numpyro_potential(target: Target):  # type: ignore[no-untyped-def]
     return lambda params: potential_x(params["x"])
 
 
-def sample(target: Target, *, cfg: Any, seed: int, chain: int,
-           progress: bool = False) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """One NUTS chain over ``target``'s flat coordinates from its seeded :meth:`Target.start`
-    (settings from ``cfg``, a :class:`mergeirl.inference.mcmc.MCMCConfig`): the draws (draws,
-    size) and numpyro's extra fields.  Depends only on (seed, chain)."""
-    from mergeirl.inference.mcmc import _jax, chain_seed
-
-    jax = _jax()
-    import jax.numpy as jnp
-    from numpyro.infer import MCMC, NUTS
-
-    kernel = NUTS(potential_fn=numpyro_potential(target), max_tree_depth=cfg.max_tree_depth,
-                  target_accept_prob=cfg.target_accept, dense_mass=False)
-    mc = MCMC(kernel, num_warmup=cfg.warmup, num_samples=cfg.draws, num_chains=1,
-              progress_bar=progress, chain_method="sequential")
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(chain, 1)))
-    x0 = target.start(rng, jitter=cfg.init_jitter, c_factor=cfg.init_c_factor)
-    mc.run(jax.random.PRNGKey(chain_seed(seed, chain)), init_params={"x": jnp.asarray(x0)},
-           extra_fields=("accept_prob", "diverging", "num_steps", "adapt_state.step_size"))
-    extra = {k: np.asarray(v) for k, v in mc.get_extra_fields().items()}
-    return np.asarray(mc.get_samples()["x"]), extra
-
-
-def run_chain(chain: int, *, data: dict[str, Any], cfg: Any, seed: int, monitored: np.ndarray,
-              mdp: MDP, progress: bool = False) -> dict[str, np.ndarray]:
-    """One NUTS chain over the log-reward coordinates; the same outputs as
-    :func:`mergeirl.inference.mcmc.run_chain`."""
-    from mergeirl.inference.mcmc import chain_summary
-
-    target = Target(data["N"], data["weight"], mdp, eta_alpha=cfg.eta_alpha,
-                    eta_beta=cfg.eta_beta)
-    xs, extra = sample(target, cfg=cfg, seed=seed, chain=chain, progress=progress)
+def build(data: dict[str, Any], options: Any) -> Density:
+    """The log-reward chart's :class:`~mergeirl.inference.nuts.Density` over ``data`` (from
+    :func:`mergeirl.inference.thesis.mcmc.prepare`); ``options`` an
+    :class:`~mergeirl.inference.options.MCMCOptions`."""
+    target = Target(data["N"], data["weight"], data["T"], float(data["gamma"]),
+                    eta_alpha=float(data["eta_alpha"]), eta_beta=float(data["eta_beta"]))
     lay = target.layout
-    pis, cs, rhos, log_alpha, log_beta = [], [], [], [], []
-    for x in xs:
-        pi, c, rho = target.policy(x)
-        _, la, lb, _ = lay.split(x)
-        pis.append(pi)
-        cs.append(c)
-        rhos.append(rho)
-        log_alpha.append(la)
-        log_beta.append(lb)
-    return chain_summary(np.stack(pis), np.stack(cs), np.stack(rhos), np.exp(np.asarray(log_beta)),
-                         np.exp(np.stack(log_alpha)), extra, monitored, cfg.max_tree_depth)
+
+    def init(rng: np.random.Generator) -> dict[str, Any]:
+        return {"x": target.start(rng, jitter=options.init_jitter,
+                                  c_factor=options.init_c_factor)}
+
+    def derive(samples: dict[str, Any]) -> dict[str, np.ndarray]:
+        pis, cs, rhos, log_alpha, log_beta = [], [], [], [], []
+        for x in np.asarray(samples["x"]):
+            pi, c, rho = target.policy(x)
+            _, la, lb, _ = lay.split(x)
+            pis.append(pi)
+            cs.append(c)
+            rhos.append(rho)
+            log_alpha.append(la)
+            log_beta.append(lb)
+        return {"policy": np.stack(pis), "reward": np.stack(rhos), "c": np.stack(cs),
+                "beta": np.exp(np.asarray(log_beta)), "alpha": np.exp(np.stack(log_alpha))}
+
+    return Density(potential=numpyro_potential(target), init=init, derive=derive,
+                   scale_names=("c", "beta"))

@@ -1,13 +1,13 @@
 """What the log-reward chains disagree on: which rewards sit at the face of their simplex.
 
-    .venv/bin/python benchmarks/diag_face_patterns.py [--variants shipped,soft,tail,alpha1] > face.json
+    .venv/bin/python benchmarks/research/diag_face_patterns.py [--variants shipped,soft,tail,alpha1] > face.json
 
 Prints one JSON object (about 7 minutes for the four variants on 2 cores).  On the bench's
 simulated thesis-size data (3 sections) it runs 2 NUTS chains (2 processes, 200 warm-up +
 150 draws, tree depth 7, the shipped start) for each variant of the target:
 
 * ``shipped``: the thesis's posterior in the shipped log-Gamma reward chart
-  (:class:`mergeirl.inference.logreward.Target`);
+  (:class:`mergeirl.inference.thesis.logreward.Target`);
 * ``soft``: the same chart and prior with a *soft* Bellman max, ``V = log sum_a exp(c Q) /
   c`` (the MaxEnt-IRL model; :class:`SoftTarget` below).  Its log density is smooth: no
   greedy action switches, so none of the stiffness changes of ``diag_greedy_stiffness.py``;
@@ -53,10 +53,12 @@ import numpy as np
 from scipy.linalg import solve_banded
 from scipy.special import log_ndtr
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # benchmarks/: bench_mcmc
 
-from mergeirl.inference.logreward import Target  # noqa: E402
-from mergeirl.model import log_softmax  # noqa: E402
+from mergeirl.inference import nuts  # noqa: E402
+from mergeirl.inference.options import MCMCOptions  # noqa: E402
+from mergeirl.inference.thesis.logreward import Target, numpyro_potential  # noqa: E402
+from mergeirl.inference.thesis.model import log_softmax  # noqa: E402
 
 FACE = 1e-3  # a reward below this is "at the face"
 OFF_FACE = 1e-2  # and one above this is clearly off it
@@ -179,29 +181,43 @@ VARIANTS = {"shipped": Target, "soft": SoftTarget, "tail": TailTarget, "alpha1":
 
 
 def variant_target(variant: str, N: np.ndarray, mdp: object) -> Target:
-    from mergeirl.inference.mcmc import MCMCConfig
-
-    cfg = MCMCConfig()
+    cfg = MCMCOptions()
     if variant == "alpha1":  # alpha pinned at 1: Dirichlet(1) rows, no pull to the faces
         from diag_logreward_blocks import pinned_target
 
         cls = pinned_target("alpha", np.ones(N.shape[1]))
     else:
         cls = VARIANTS[variant]
-    return cls(N, np.ones(N.shape[0]), mdp, eta_alpha=cfg.eta_alpha, eta_beta=cfg.eta_beta)
+    return cls(N, np.ones(N.shape[0]), mdp.T, mdp.gamma,  # type: ignore[attr-defined]
+               eta_alpha=cfg.eta_alpha, eta_beta=cfg.eta_beta)
+
+
+def target_density(target: Target, options: MCMCOptions) -> nuts.Density:
+    """``target`` for the shared NUTS driver, with the shipped log-reward chart's potential
+    and start (as :func:`mergeirl.inference.thesis.logreward.build`), but a ``derive`` that
+    keeps the flat draws themselves: the policy is computed afterwards, outside the timing,
+    by the same ``target`` (the soft variant warm-starts its Newton solve from its last call)."""
+
+    def init(rng: np.random.Generator) -> dict:
+        return {"x": target.start(rng, jitter=options.init_jitter,
+                                  c_factor=options.init_c_factor)}
+
+    return nuts.Density(potential=numpyro_potential(target), init=init,
+                        derive=lambda samples: {"x": np.asarray(samples["x"])})
 
 
 def run_chain(args: tuple) -> dict:
     """One chain of the shipped sampler's NUTS on a variant (same start, settings, seeds)."""
     variant, chain, seed, depth, warmup, draws, data = args
-    from mergeirl.inference.logreward import sample
-    from mergeirl.inference.mcmc import MCMCConfig
+    from mergeirl.inference.thesis.mcmc import settings_of
 
     target = variant_target(variant, data["N"], data["mdp"])
-    cfg = MCMCConfig(warmup=warmup, draws=draws, max_tree_depth=depth)
+    opts = MCMCOptions(warmup=warmup, draws=draws, max_tree_depth=depth)
     t0 = time.perf_counter()
-    xs, extra = sample(target, cfg=cfg, seed=seed, chain=chain)
+    res = nuts.run_chain(chain, build=lambda _, options: target_density(target, options),
+                         data=None, options=opts, settings=settings_of(opts), seed=seed)
     seconds = time.perf_counter() - t0
+    xs, extra = res["values"]["x"], res["stats"]
     pis, cs, rhos = zip(*(target.policy(x) for x in xs), strict=True)
     return {"pi": np.stack(pis), "c": np.stack(cs), "rho": np.stack(rhos), "seconds": seconds,
             "step": float(extra["adapt_state.step_size"][-1])}
@@ -236,15 +252,15 @@ def main() -> int:
     from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
 
     from bench_mcmc import prepare, weighted_hellinger
-    from mergeirl.inference import mcmc
+    from mergeirl.inference.diagnostics import monitored_entries
 
     with tempfile.TemporaryDirectory() as tmp:
         _, mdp, truth, N, _ = prepare(Path(tmp), "three", 0, False)
-    mon = mcmc.monitored_entries(N)
+    mon = monitored_entries(N)
     n_s = N.sum(axis=2)[mon[:, 0], mon[:, 1]]
     emp = N[mon[:, 0], mon[:, 1], mon[:, 2]] / n_s
     data_sd = np.sqrt(np.maximum(emp * (1 - emp), 1e-12) / n_s)
-    out: dict = {"command": " ".join(["benchmarks/diag_face_patterns.py", *sys.argv[1:]]),
+    out: dict = {"command": " ".join(["benchmarks/research/diag_face_patterns.py", *sys.argv[1:]]),
                  "monitored_entries": int(len(mon)), "face": FACE, "off_face": OFF_FACE}
     data = {"N": N, "mdp": mdp}
     with mp.get_context("spawn").Pool(2) as pool:

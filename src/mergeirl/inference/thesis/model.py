@@ -1,6 +1,6 @@
 """The hierarchical Bayesian multitask model of thesis Ch. 4 (Fig 4.1, Sections 4.2.1-4.2.4).
 
-Generative model (DESIGN.md, "Model"), for M tasks on a CMP with S states and A actions::
+Generative model (docs/design.md, "Model"), for M tasks on a CMP with S states and A actions::
 
     beta        ~ Exp(rate eta_beta)                  softmax hyperprior, eta_beta = 5 (4.2.2)
     alpha[s]    ~ Exp(rate eta_alpha), every state     reward hyperprior, eta_alpha = 10 (4.2.4)
@@ -23,6 +23,7 @@ log-sum-exp, so ``log_rho`` is exact and finite even where ``rho`` underflows.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.special import gammaln, logsumexp
@@ -89,7 +90,7 @@ def log_dirichlet(log_x: np.ndarray, alpha: np.ndarray) -> np.ndarray:
             + ((alpha - 1.0) * log_x).sum(-1))
 
 
-def log_exponential(x: np.ndarray, rate: np.ndarray) -> np.ndarray:
+def log_exponential(x: np.ndarray, rate: np.ndarray | float) -> np.ndarray:
     """log Exp(x; rate) = log rate - rate x."""
     rate = np.asarray(rate, dtype=np.float64)
     return np.log(rate) - rate * np.asarray(x, dtype=np.float64)
@@ -186,3 +187,32 @@ def task_loglik(Q: np.ndarray, c: float | np.ndarray, N: np.ndarray, n_traj: np.
 def log_weight(task_logliks: np.ndarray) -> np.ndarray:
     """The sample's log likelihood weight: the sum over tasks (last axis), Fig 4.5."""
     return np.asarray(task_logliks, dtype=np.float64).sum(axis=-1)
+
+
+# -- the inverse Bellman map (both NUTS charts start from it; mergeirl.inference.thesis.logits)
+
+
+def smoothed_empirical(N: np.ndarray) -> np.ndarray:
+    """Per-state action frequencies with half a count added to every action (M, S, A): the
+    point both NUTS charts start from."""
+    return (N + 0.5) / (N.sum(axis=2, keepdims=True) + 0.5 * N.shape[2])
+
+
+def bellman_k0(T: np.ndarray, gamma: float) -> np.ndarray:
+    """``K0 = gamma (I - gamma Pbar)^{-1} Pbar`` with ``Pbar = mean_a T[:, a, :]``: the
+    constant part of the per-state shift ``k0 = K0 L`` of the inverse Bellman map
+    (:mod:`mergeirl.inference.thesis.logits`)."""
+    Pbar = np.asarray(T, dtype=np.float64).mean(axis=1)
+    return gamma * np.linalg.solve(np.eye(Pbar.shape[0]) - gamma * Pbar, Pbar)
+
+
+def inverse_bellman_d(ell: Any, T: Any, K0: Any, gamma: float, xp: Any = np) -> Any:
+    """``D`` (M, S, A) of the inverse Bellman map for centred logits ``ell``:
+
+    ``D = ell + k0 - gamma T (L + k0)`` with ``L = max_a ell`` and ``k0 = K0 L``; its rows sum
+    to 0 and ``rho = 1/A + D/c`` is a reward whose optimal Q gives ``softmax(c Q) =
+    softmax(ell)``.  ``xp`` is the array module (numpy, or jax.numpy inside a target).
+    """
+    L = ell.max(axis=2)
+    k0 = xp.einsum("st,mt->ms", K0, L)
+    return ell + k0[..., None] - gamma * xp.einsum("sat,mt->msa", T, L + k0)

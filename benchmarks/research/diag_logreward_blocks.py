@@ -1,14 +1,19 @@
 """Which block holds the log-reward chart back?  Prints one JSON object (about 9 minutes).
 
-    .venv/bin/python benchmarks/diag_logreward_blocks.py [--warmup 300] [--draws 200]
+    .venv/bin/python benchmarks/research/diag_logreward_blocks.py [--warmup 300] [--draws 200]
 
 On the bench's simulated thesis-size data (3 sections), runs NUTS in the log-reward chart
-(:mod:`mergeirl.inference.logreward`, 2 chains, tree depth 7) three times: with every block
+(:mod:`mergeirl.inference.thesis.logreward`, 2 chains, tree depth 7) three times: with every block
 free, with alpha pinned at ``--alpha`` for every state, and with c pinned at ``--c`` per
 task (the free run's posterior means).  A pinned block is replaced in the density by its
 value, and its own coordinates get a standard normal so the target stays proper (they do
 not touch the rest).  If pinning a block made the policy entries converge, that block
 would be the slow one.
+
+The pinned runs go through the package's own fit (:func:`mergeirl.inference.thesis.mcmc.fit`,
+chains in this process) with ``logreward.Target`` replaced for the duration of the fit by
+the pinned subclass (``logreward.build`` constructs ``logreward.Target``), so every other
+part of the sampler -- start, seeds, settings, diagnostics -- is the shipped one.
 """
 
 from __future__ import annotations
@@ -19,13 +24,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # benchmarks/: bench_mcmc
 
 from bench_mcmc import prepare, weighted_hellinger  # noqa: E402
-from mergeirl.inference import logreward, mcmc  # noqa: E402
+from mergeirl.inference.thesis import logreward, mcmc  # noqa: E402
 
 
 def pinned_target(block: str, value: np.ndarray) -> type:
@@ -58,15 +64,12 @@ def pinned_target(block: str, value: np.ndarray) -> type:
 
 
 def run(N, n_traj, mdp, truth, args, block: str | None, value=None) -> dict:
-    saved = logreward.Target
-    if block is not None:
-        logreward.Target = pinned_target(block, np.asarray(value, dtype=np.float64))
-    try:
+    cls = (logreward.Target if block is None
+           else pinned_target(block, np.asarray(value, dtype=np.float64)))
+    with mock.patch.object(logreward, "Target", cls):
         t0 = time.perf_counter()
         r = mcmc.fit(N, n_traj, mdp, seed=0, chains=2, warmup=args.warmup, draws=args.draws,
-                     max_tree_depth=7, progress=False, chart="rewards")
-    finally:
-        logreward.Target = saved
+                     max_tree_depth=7, workers=1, progress=False, chart="rewards")
     d = r.diagnostics
     return {"pinned": block, "value": None if value is None else list(map(float, np.ravel(value))),
             "seconds": round(time.perf_counter() - t0, 1),
@@ -88,7 +91,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         _, mdp, truth, N, n_traj = prepare(Path(tmp), "three", 0, False)
         S = mdp.n_states
-        out = {"command": " ".join(["benchmarks/diag_logreward_blocks.py", *sys.argv[1:]]),
+        out = {"command": " ".join(["benchmarks/research/diag_logreward_blocks.py", *sys.argv[1:]]),
                "free": run(N, n_traj, mdp, truth, args, None),
                "alpha_pinned": run(N, n_traj, mdp, truth, args, "alpha", np.full(S, args.alpha)),
                "c_pinned": run(N, n_traj, mdp, truth, args, "c",

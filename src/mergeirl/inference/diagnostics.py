@@ -1,0 +1,264 @@
+"""Convergence diagnostics of MCMC draws: plain array-in / array-out functions.
+
+Every function takes draws shaped ``(chains, draws, ...)`` (numpy arrays) and returns
+numbers or small dicts of JSON-ready values; none knows which model made the draws.
+
+* :func:`monitored_entries`, :func:`convergence` -- split R-hat and effective sample size
+  (numpyro's definitions: Gelman et al., *BDA3*, 11.4-11.5) of policy entries and of the
+  thesis's c, and the verdict ``converged``;
+* :func:`face_pattern` -- how many of the thesis's rewards sit at the face of their
+  Dirichlet simplex, per chain (the slow variable of its chains; docs/inference.md);
+* :func:`convergence_warning` -- the one line a user sees when a run has not converged.
+
+References: Gelman et al. (2013), *Bayesian Data Analysis*, 3rd ed., 11.4-11.5; numpyro's
+``diagnostics`` module; Stan's tree-depth advice (Hoffman & Gelman 2014).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mergeirl.inference.options import MAX_TREE_DEPTH
+
+# Policy entries are monitored (R-hat, ESS) at states visited at least this often.
+MONITOR_MIN_VISITS = 100
+# A run has converged when every monitored entry has split R-hat <= RHAT_OK and ESS >= ESS_OK.
+RHAT_OK = 1.05
+ESS_OK = 100.0
+# A reward below this sits at the face of its Dirichlet simplex (docs/inference.md).
+FACE_RHO = 1e-3
+
+
+def monitored_entries(N: np.ndarray, min_visits: int = MONITOR_MIN_VISITS) -> np.ndarray:
+    """(task, state, action) of every policy entry at a state visited >= ``min_visits`` times."""
+    visits = N.sum(axis=2)
+    m, s = np.nonzero(visits >= min_visits)
+    A = N.shape[2]
+    return np.stack([np.repeat(m, A), np.repeat(s, A), np.tile(np.arange(A), m.size)], axis=1)
+
+
+def convergence(policy_trace: np.ndarray, c_trace: np.ndarray,
+                entry_counts: np.ndarray | None = None) -> dict[str, Any]:
+    """Split R-hat and effective sample size (numpyro's definitions) of policy entries and c.
+
+    ``policy_trace`` is (chains, draws, K) over the monitored entries, ``c_trace`` (chains,
+    draws, M).  With ``entry_counts`` (K,), the same figures are also given for the entries
+    whose action was observed at least 5 times (``*_observed``), which separates the
+    data-pinned entries from those the prior alone places.
+    """
+    from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
+
+    out: dict[str, Any] = {"monitor_min_visits": MONITOR_MIN_VISITS,
+                           "monitored_entries": int(policy_trace.shape[2])}
+    pt = np.asarray(policy_trace, dtype=np.float64)
+    if pt.shape[2] and pt.shape[0] >= 2:
+        rhat = np.asarray(split_gelman_rubin(pt))
+        ess = np.asarray(effective_sample_size(pt))
+        # An entry that never moves (pi ~ 0 to float precision) has undefined R-hat.
+        ok = np.isfinite(rhat)
+        out["policy_rhat_max"] = float(np.max(rhat[ok])) if ok.any() else float("nan")
+        out["policy_ess_min"] = float(np.min(ess[np.isfinite(ess)])) if ok.any() else float("nan")
+        out["policy_rhat_frac_below_1.05"] = float(np.mean(rhat[ok] <= 1.05)) if ok.any() else 0.0
+    else:
+        out["policy_rhat_max"] = float("nan")
+        out["policy_ess_min"] = float(pt.shape[0] * pt.shape[1]) if pt.shape[2] else float("nan")
+    if entry_counts is not None and pt.shape[0] >= 2 and pt.shape[2]:
+        obs = np.asarray(entry_counts) >= 5
+        if obs.any():
+            r = np.asarray(split_gelman_rubin(pt[:, :, obs]))
+            e = np.asarray(effective_sample_size(pt[:, :, obs]))
+            out["policy_rhat_max_observed"] = float(np.nanmax(r))
+            out["policy_ess_min_observed"] = float(np.nanmin(e))
+            out["observed_entries"] = int(obs.sum())
+    ct = np.asarray(c_trace, dtype=np.float64)
+    if ct.shape[0] >= 2:
+        out["c_rhat"] = np.asarray(split_gelman_rubin(ct)).tolist()
+    else:
+        out["c_rhat"] = [float("nan")] * ct.shape[2]
+    out["c_ess"] = np.asarray(effective_sample_size(ct)).tolist()
+    # None: not judged (one chain, or no state visited often enough to monitor)
+    r, e = out["policy_rhat_max"], out["policy_ess_min"]
+    out["converged"] = (bool(r <= RHAT_OK and e >= ESS_OK)
+                        if np.isfinite(r) and np.isfinite(e) else None)
+    return out
+
+
+def face_pattern(face_trace: np.ndarray) -> dict[str, Any]:
+    """Per task, the mean number of rewards at the simplex face (``rho < FACE_RHO``) and its
+    split R-hat, from ``face_trace`` (chains, draws, M).
+
+    To make an action rare the likelihood can push its reward onto the face (and the
+    prior's alpha < 1 pulls toward it too); there the action's probability is left to the
+    next states' values, so the posterior is a mixture over which rewards sit at the face,
+    and chains that disagree on this disagree on the policy too (docs/inference.md).  R-hat is None with one chain, and infinite when the chains never move
+    but hold different counts (null in ``summary.json``).
+    """
+    from numpyro.diagnostics import split_gelman_rubin
+
+    ft = np.asarray(face_trace, dtype=np.float64)
+    rhat: list[float | None] = [None] * ft.shape[2]
+    if ft.shape[0] >= 2:
+        # a count that never moves in any chain has no spread to compare: R-hat 1 if the
+        # chains agree on it, infinite if they do not
+        r = np.asarray(split_gelman_rubin(ft))
+        same = np.ptp(ft.reshape(-1, ft.shape[2]), axis=0) == 0
+        rhat = [1.0 if same[m] else float(r[m]) if np.isfinite(r[m]) else float("inf")
+                for m in range(ft.shape[2])]
+    return {"face_rho": FACE_RHO, "face_count_mean": ft.mean(axis=(0, 1)).tolist(),
+            "face_count_chain_means": ft.mean(axis=1).tolist(), "face_count_rhat": rhat}
+
+
+def convergence_warning(diagnostics: dict[str, Any]) -> str | None:
+    """The one-line warning for a run whose monitored policy entries have not converged."""
+    if diagnostics.get("converged") is not False:
+        return None
+    return (f"mcmc chains have not converged: policy split R-hat max "
+            f"{diagnostics.get('policy_rhat_max', float('nan')):.3g} (want <= {RHAT_OK}), "
+            f"ESS min {diagnostics.get('policy_ess_min', float('nan')):.3g} (want >= {ESS_OK:g}) "
+            f"over states visited >= {MONITOR_MIN_VISITS} times; the posterior means are "
+            f"those of where the chains are (docs/inference.md)"
+            + _face_hint(diagnostics) + _depth_hint(diagnostics))
+
+
+def _face_hint(diagnostics: dict[str, Any]) -> str:
+    """Say so when the chains sit in different face patterns (:func:`face_pattern`)."""
+    rhat = [r for r in diagnostics.get("face_count_rhat") or [] if r is not None]
+    if not rhat or max(rhat) <= 1.1:
+        return ""
+    return (f"; the chains hold different numbers of rewards at the simplex face "
+            f"(R-hat of that count up to {max(rhat):.3g})")
+
+
+def _depth_hint(diagnostics: dict[str, Any]) -> str:
+    """Stan's advice when most trajectories were cut at the tree-depth limit."""
+    sat, depth = diagnostics.get("tree_depth_saturation"), diagnostics.get("max_tree_depth")
+    if not sat or depth is None or max(sat) < 0.5 or depth >= MAX_TREE_DEPTH:
+        return ""
+    deeper = min(depth + 2, MAX_TREE_DEPTH)
+    return (f"; {max(sat):.0%} of draws hit the tree depth limit {depth}, so longer "
+            f"trajectories may mix better: --max-tree-depth {deeper} (infer.mcmc.max_tree_depth),"
+            f" about {2 ** (deeper - depth)}x the time")
+
+
+
+
+def ebfmi(energy: np.ndarray) -> np.ndarray:
+    """Energy Bayesian fraction of missing information per chain (Betancourt 2016, Eq 15):
+    ``sum_n (E_n - E_{n-1})^2 / sum_n (E_n - mean E)^2`` of the Hamiltonian's energy
+    (chains, draws).  Below about 0.3, the momentum resampling cannot explore the energy
+    distribution (heavy tails, funnels)."""
+    e = np.asarray(energy, dtype=np.float64)
+    num = np.sum(np.diff(e, axis=1) ** 2, axis=1)
+    den = np.sum((e - e.mean(axis=1, keepdims=True)) ** 2, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0, num / den, np.nan)
+
+
+# -- rank-normalised diagnostics (Vehtari et al. 2021), through ArviZ's array functions ------
+
+# Vehtari et al. (2021), Sec. 4: R-hat below 1.01 and bulk and tail ESS above 400 (100 a
+# chain for 4 chains) before the draws' summaries are trusted.
+RHAT_STRICT = 1.01
+ESS_STRICT = 400.0
+DIVERGENCE_SHARE_OK = 0.001
+EBFMI_OK = 0.3
+
+
+def _chains_first(draws: np.ndarray) -> np.ndarray:
+    """(chains, draws, K) float64 with the quantity flattened (K >= 1)."""
+    x = np.asarray(draws, dtype=np.float64)
+    return x.reshape(x.shape[0], x.shape[1], -1)
+
+
+def rank_rhat(draws: np.ndarray) -> np.ndarray:
+    """Rank-normalised split R-hat (Vehtari et al. 2021, Eq. 14, the larger of the bulk and
+    the folded version) of each quantity of ``draws`` (chains, draws, ...) -> (K,).  A
+    quantity that never moves in any chain gets 1 if the chains agree on it, inf if not."""
+    from arviz_stats.base import array_stats
+
+    x = _chains_first(draws)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.asarray(array_stats.rhat(np.moveaxis(x, 2, 0), chain_axis=-2, draw_axis=-1))
+    flat = np.ptp(x.reshape(-1, x.shape[2]), axis=0) == 0
+    r = np.where(np.isfinite(r), r, np.inf)
+    return np.where(flat, 1.0, r)
+
+
+def ess(draws: np.ndarray, method: str = "bulk") -> np.ndarray:
+    """Bulk or tail effective sample size (Vehtari et al. 2021, Sec. 4.3) of each quantity of
+    ``draws`` (chains, draws, ...) -> (K,); a constant quantity gets the number of draws."""
+    from arviz_stats.base import array_stats
+
+    x = _chains_first(draws)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # the tail ESS is the smaller of the 5% and 95% quantiles' (Vehtari et al. 2021)
+        e = np.asarray(array_stats.ess(np.moveaxis(x, 2, 0), chain_axis=-2, draw_axis=-1,
+                                       method=method, prob=0.05 if method == "tail" else None))
+    flat = np.ptp(x.reshape(-1, x.shape[2]), axis=0) == 0
+    return np.where(flat, float(x.shape[0] * x.shape[1]), np.where(np.isfinite(e), e, 0.0))
+
+
+def nuts_convergence(policy: np.ndarray, scales: dict[str, np.ndarray],
+                     stats: dict[str, np.ndarray], max_tree_depth: int) -> dict[str, Any]:
+    """The diagnostics users of Stan and ArviZ expect, over the monitored policy entries
+    ``policy`` (chains, draws, K) and every scale parameter (name -> (chains, draws, ...)):
+    rank-normalised R-hat, bulk and tail ESS, divergences, E-BFMI and tree depth, and the
+    verdict ``converged`` (R-hat <= 1.01, bulk and tail ESS >= 400, divergences <= 0.1% of
+    draws, E-BFMI >= 0.3 in every chain)."""
+    out: dict[str, Any] = {"monitored_entries": int(np.asarray(policy).shape[2])}
+    n_chains, n_draws = np.asarray(policy).shape[:2]
+    if out["monitored_entries"]:
+        out["policy_rhat_max"] = float(rank_rhat(policy).max())
+        out["policy_ess_min"] = float(ess(policy, "bulk").min())
+        out["policy_ess_tail_min"] = float(ess(policy, "tail").min())
+    else:
+        out.update(policy_rhat_max=float("nan"), policy_ess_min=float("nan"),
+                   policy_ess_tail_min=float("nan"))
+    per_scale = {}
+    for name, d in scales.items():
+        per_scale[name] = {"rhat": rank_rhat(d).tolist(), "ess_bulk": ess(d, "bulk").tolist(),
+                           "ess_tail": ess(d, "tail").tolist(),
+                           "mean": _chains_first(d).mean(axis=(0, 1)).tolist(),
+                           "sd": _chains_first(d).std(axis=(0, 1)).tolist()}
+    out["scales"] = per_scale
+    allr = [r for s in per_scale.values() for r in s["rhat"]]
+    alle = [e for s in per_scale.values() for e in (*s["ess_bulk"], *s["ess_tail"])]
+    out["scale_rhat_max"] = float(max(allr)) if allr else None
+    out["scale_ess_min"] = float(min(alle)) if alle else None
+    div = int(np.asarray(stats["diverging"]).sum())
+    out["divergences"] = div
+    out["divergence_share"] = div / float(n_chains * n_draws)
+    eb = ebfmi(np.asarray(stats["energy"])) if "energy" in stats else np.array([np.nan])
+    out["ebfmi"] = eb.tolist()
+    out["ebfmi_min"] = float(np.nanmin(eb)) if np.isfinite(eb).any() else None
+    steps = np.asarray(stats["num_steps"])
+    out["max_tree_depth"] = int(max_tree_depth)
+    out["tree_depth_saturation"] = np.mean(steps >= 2 ** max_tree_depth - 1, axis=1).tolist()
+    checks = [out["policy_rhat_max"] <= RHAT_STRICT, out["policy_ess_min"] >= ESS_STRICT,
+              out["policy_ess_tail_min"] >= ESS_STRICT,
+              out["divergence_share"] <= DIVERGENCE_SHARE_OK,
+              out["ebfmi_min"] is not None and out["ebfmi_min"] >= EBFMI_OK]
+    if allr:
+        checks += [out["scale_rhat_max"] <= RHAT_STRICT, out["scale_ess_min"] >= ESS_STRICT]
+    out["thresholds"] = {"rhat": RHAT_STRICT, "ess": ESS_STRICT,
+                         "divergence_share": DIVERGENCE_SHARE_OK, "ebfmi": EBFMI_OK}
+    out["converged"] = bool(all(checks)) if n_chains >= 2 else None
+    return out
+
+
+def strict_warning(diagnostics: dict[str, Any]) -> str | None:
+    """The one-line warning when :func:`nuts_convergence` says the run has not converged."""
+    if diagnostics.get("converged") is not False:
+        return None
+
+    def f(key: str) -> str:
+        v = diagnostics.get(key)
+        return "-" if v is None else f"{v:.4g}"
+
+    return (f"NUTS chains have not converged: policy R-hat max {f('policy_rhat_max')}, bulk / "
+            f"tail ESS min {f('policy_ess_min')} / {f('policy_ess_tail_min')}; scales R-hat "
+            f"max {f('scale_rhat_max')}, ESS min {f('scale_ess_min')}; "
+            f"{diagnostics.get('divergences')} divergences, E-BFMI min {f('ebfmi_min')} (want "
+            f"R-hat <= {RHAT_STRICT}, ESS >= {ESS_STRICT:g}, E-BFMI >= {EBFMI_OK})")

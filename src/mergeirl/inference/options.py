@@ -1,0 +1,126 @@
+"""The options of the infer stage: one frozen record per (model, method), the single source
+of their defaults (:mod:`mergeirl.options`).
+
+``[infer]`` of the run configuration holds ``model``, ``method`` and ``seed`` and one
+sub-table per method: ``[infer.lw]`` (:class:`LWOptions`, the thesis's likelihood weighting)
+and ``[infer.mcmc]`` (:class:`MCMCOptions`, NUTS over the thesis's posterior).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from mergeirl.options import OptionError, Options, option
+
+# (model, method) pairs that exist
+MODELS = ("thesis",)
+METHODS = ("mcmc", "lw")
+PAIRS = (("thesis", "mcmc"), ("thesis", "lw"))
+DEFAULT_MODEL = "thesis"
+DEFAULT_METHOD = "mcmc"
+
+PROPOSALS = ("prior", "data")
+CHARTS = ("rewards", "logits")
+# 2^15 - 1 leapfrog steps (~50 s) a draw is already far past any useful run.
+MAX_TREE_DEPTH = 15
+
+
+@dataclass(frozen=True)
+class ThesisPrior(Options):
+    """The rates of the thesis's hyperpriors (Sections 4.2.2, 4.2.4), shared by its methods."""
+
+    eta_alpha: float = option(10.0, gt=0, metavar="RATE",
+                              help="rate of the reward hyperprior Exp (Sec 4.2.4)")
+    eta_beta: float = option(5.0, gt=0, metavar="RATE",
+                             help="rate of the softmax hyperprior Exp (Sec 4.2.2)")
+
+
+@dataclass(frozen=True)
+class Backend(Options):
+    """Where the work runs (:mod:`mergeirl.inference.backends`); never what it returns."""
+
+    workers: int | None = option(None, ge=1, metavar="N",
+                                 help="run on a local Dask cluster of N worker processes")
+    scheduler: str | None = option(None, metavar="ADDRESS",
+                                   help="run on the Dask cluster at ADDRESS (tcp://host:8786)")
+
+
+@dataclass(frozen=True)
+class LWOptions(ThesisPrior, Backend):
+    """Likelihood weighting from the prior (thesis Figs 4.4-4.6)."""
+
+    TABLE = "infer.lw"
+
+    samples: int = option(500_000, ge=1, metavar="K",
+                          help="lw: number of prior samples (the thesis's 500,000)")
+    proposal: str = option("prior", choices=PROPOSALS,
+                           help="lw: sample from the prior (the thesis) or a data-informed "
+                                "proposal (Ch. 5 'implicit sampling')")
+    divide: bool = option(True, help="divide each task's log-likelihood by its number of "
+                                     "trajectories (the thesis's)")
+    c_free: bool = option(False, help="lw: the c-free policy of Eq 5.2 instead of softmax(c Q)")
+    block_size: int = option(1024, ge=1, metavar="B",
+                             help="lw: samples per block (a property of the run)")
+    threads: int | None = option(None, ge=1, metavar="N",
+                                 help="lw: threads in this process (unset: all cores)")
+    checkpoint_every: float = option(10.0, ge=0, metavar="SECONDS",
+                                     help="lw: seconds between checkpoints (0: every block)")
+
+
+@dataclass(frozen=True)
+class MCMCOptions(ThesisPrior, Backend):
+    """NUTS over the thesis's posterior (:mod:`mergeirl.inference.thesis`)."""
+
+    TABLE = "infer.mcmc"
+
+    chart: str = option("rewards", choices=CHARTS,
+                        help="mcmc: NUTS over log-Gamma rewards or policy logits")
+    chains: int = option(2, ge=1, help="mcmc: number of chains")
+    warmup: int = option(150, ge=1, help="mcmc: warm-up iterations per chain")
+    draws: int = option(100, ge=4, help="mcmc: draws per chain")
+    max_tree_depth: int = option(5, ge=1, le=MAX_TREE_DEPTH, metavar="D",
+                                 help="mcmc: NUTS tree depth, up to 2^D - 1 leapfrog steps a "
+                                      "draw (deeper mixes better, docs/inference.md)")
+    target_accept: float = option(0.8, gt=0, lt=1, cli=False,
+                                  help="NUTS's target acceptance probability")
+    divide: bool = option(False, help="divide each task's log-likelihood by its number of "
+                                      "trajectories (the thesis's; off: the full likelihood)")
+    # log|det(I - gamma P_greedy)| is piecewise constant: it jumps whenever a state's greedy
+    # action changes, which breaks the leapfrog integrator; off by default (docs/inference.md).
+    exact_jacobian: bool = option(False, cli=False,
+                                  help="logits chart: keep the piecewise-constant Jacobian factor")
+    init_jitter: float = option(0.1, ge=0, cli=False, help="sd of the seeded jitter of the start")
+    init_c_factor: float = option(0.1, gt=0, cli=False,
+                                  help="rewards chart: the start's c as a multiple of c_min "
+                                       "of the smoothed empirical policy")
+    fisher_pseudo: float = option(1.0, ge=0, cli=False,
+                                  help="logits chart: pseudo-count of the Fisher whitening")
+    fisher_ridge: float = option(0.1, ge=0, cli=False,
+                                 help="logits chart: ridge of the Fisher whitening")
+    compare: bool = option(True, help="score 1-4 sections by held-out likelihood "
+                                      "(summary.json model_comparison)")
+    compare_warmup: int = option(60, ge=1, cli=False,
+                                 help="warm-up iterations of each model-comparison fit")
+    compare_draws: int = option(30, ge=4, cli=False, help="draws of each model-comparison fit")
+
+
+@dataclass(frozen=True)
+class InferOptions(Options):
+    """``[infer]``: which model and method, the seed, and each method's options."""
+
+    TABLE = "infer"
+
+    model: str = option(DEFAULT_MODEL, choices=MODELS, help="reward model")
+    method: str = option(DEFAULT_METHOD, choices=METHODS, help="inference method")
+    seed: int = option(0, ge=0, help="random seed")
+    lw: LWOptions = option(LWOptions(), cli=False, help="likelihood weighting")
+    mcmc: MCMCOptions = option(MCMCOptions(), cli=False, help="NUTS")
+
+    def check(self) -> None:
+        if (self.model, self.method) not in PAIRS:
+            raise OptionError("method", f"model {self.model!r} has no method {self.method!r} "
+                                        f"(pairs: {', '.join('/'.join(p) for p in PAIRS)})")
+
+    def method_options(self, method: str | None = None) -> Options:
+        """The record of ``method`` (default: this one's)."""
+        return getattr(self, method or self.method)

@@ -1,0 +1,177 @@
+"""Tests of the shared NUTS driver (mergeirl.inference.nuts), the rank-normalised
+diagnostics (mergeirl.inference.diagnostics), the one infer stage and posterior.nc."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mergeirl import cli
+from mergeirl.errors import InputError
+from mergeirl.inference import diagnostics as dg
+from mergeirl.inference import nuts, resolve
+from mergeirl.inference.options import InferOptions, MCMCOptions
+
+# -- a model defined here, outside the package: the driver needs no edit for it --------------
+
+def gaussian_build(data, options):
+    """A Gaussian with known mean and sd per coordinate (a model module's ``build``)."""
+    import jax.numpy as jnp
+
+    mu, sd = jnp.asarray(data["mu"]), jnp.asarray(data["sd"])
+
+    def potential(params):
+        return 0.5 * jnp.sum(((params["x"] - mu) / sd) ** 2)
+
+    def init(rng):
+        return {"x": rng.normal(size=data["mu"].shape)}
+
+    def derive(samples):
+        x = np.asarray(samples["x"])
+        return {"x": x, "scale": np.exp(x[:, :1])}
+
+    return nuts.Density(potential=potential, init=init, derive=derive, scale_names=("scale",))
+
+
+def _gaussian_draws(seed: int, chains: int = 2) -> nuts.Draws:
+    data = {"mu": np.array([1.0, -2.0, 0.5]), "sd": np.array([0.5, 2.0, 1.0])}
+    settings = nuts.NUTSSettings(chains=chains, warmup=200, draws=300, max_tree_depth=4)
+    return nuts.sample(gaussian_build, data, None, settings, seed=seed, progress=False)
+
+
+def test_driver_samples_any_model_reproducibly():
+    a = _gaussian_draws(seed=4)
+    b = _gaussian_draws(seed=4)
+    c = _gaussian_draws(seed=5)
+    assert a.values["x"].shape == (2, 300, 3)
+    np.testing.assert_array_equal(a.values["x"], b.values["x"])
+    assert not np.array_equal(a.values["x"], c.values["x"])
+    x = a.values["x"].reshape(-1, 3)
+    np.testing.assert_allclose(x.mean(axis=0), [1.0, -2.0, 0.5], atol=0.25)
+    np.testing.assert_allclose(x.std(axis=0), [0.5, 2.0, 1.0], rtol=0.2)
+    assert a.scale_names == ("scale",)
+    for key in ("accept_prob", "diverging", "num_steps", "energy"):
+        assert a.stats[key].shape == (2, 300)
+    # the posterior mean is the mean of the per-chain means
+    np.testing.assert_allclose(a.mean("x"), a.chain_means("x").mean(axis=0))
+    stats = nuts.sampler_stats(a)
+    assert len(stats["ebfmi"]) == 2 and min(stats["ebfmi"]) > 0.3
+    assert sum(stats["divergences"]) == 0
+
+
+def test_driver_gives_the_same_chains_on_a_dask_cluster():
+    pytest.importorskip("dask.distributed")
+    data = {"mu": np.array([0.0, 1.0]), "sd": np.array([1.0, 0.3])}
+    settings = nuts.NUTSSettings(chains=2, warmup=30, draws=20, max_tree_depth=3)
+    here = nuts.sample(gaussian_build, data, None, settings, seed=2, progress=False)
+    there = nuts.sample(gaussian_build, data, None, settings, seed=2, workers=2, progress=False)
+    np.testing.assert_array_equal(here.values["x"], there.values["x"])
+
+
+def test_rank_normalised_diagnostics_on_known_draws():
+    rng = np.random.default_rng(0)
+    good = rng.normal(size=(4, 500, 6))
+    assert dg.rank_rhat(good).max() < 1.01
+    assert dg.ess(good, "bulk").min() > 1000 and dg.ess(good, "tail").min() > 1000
+    shifted = good.copy()
+    shifted[0] += 2.0
+    assert dg.rank_rhat(shifted).min() > 1.1
+    # a strongly autocorrelated chain has few effective draws
+    ar = np.zeros((4, 500, 1))
+    for t in range(1, 500):
+        ar[:, t] = 0.99 * ar[:, t - 1] + rng.normal(size=(4, 1))
+    assert dg.ess(ar, "bulk")[0] < 150
+    # constant quantities: agreeing chains are converged, disagreeing ones are not
+    const = np.zeros((4, 50, 2))
+    const[1, :, 1] = 1.0
+    r = dg.rank_rhat(const)
+    assert r[0] == 1.0 and r[1] > 1e3
+
+
+def test_ebfmi_separates_random_walk_energy_from_independent_energy():
+    rng = np.random.default_rng(1)
+    independent = rng.normal(size=(2, 1000))
+    walk = np.cumsum(rng.normal(size=(2, 1000)), axis=1)
+    np.testing.assert_allclose(dg.ebfmi(independent), 2.0, rtol=0.15)
+    assert dg.ebfmi(walk).max() < 0.1
+
+
+def test_nuts_convergence_verdict_and_warning():
+    draws = _gaussian_draws(seed=1, chains=4)
+    d = dg.nuts_convergence(draws.values["x"], {"scale": draws.values["scale"]}, draws.stats, 4)
+    for key in ("policy_rhat_max", "policy_ess_min", "policy_ess_tail_min", "scale_rhat_max",
+                "scale_ess_min", "divergences", "ebfmi_min", "converged"):
+        assert key in d
+    assert d["monitored_entries"] == 3
+    assert d["policy_rhat_max"] < 1.05 and d["ebfmi_min"] > 0.3
+    assert d["converged"] == (d["policy_rhat_max"] <= 1.01 and d["policy_ess_min"] >= 400
+                              and d["policy_ess_tail_min"] >= 400 and d["scale_rhat_max"] <= 1.01
+                              and d["scale_ess_min"] >= 400 and d["divergence_share"] <= 0.001
+                              and d["ebfmi_min"] >= 0.3)
+    assert (dg.strict_warning(d) is None) == bool(d["converged"])
+    stuck = draws.values["x"].copy()
+    stuck[0] += 5
+    bad = dg.nuts_convergence(stuck, {}, draws.stats, 4)
+    assert bad["converged"] is False and "not converged" in dg.strict_warning(bad)
+
+
+def test_resolve_routes_options_to_the_method_and_names_strays():
+    opts = resolve(method="lw", samples=123, seed=4)
+    assert opts.method == "lw" and opts.lw.samples == 123 and opts.seed == 4
+    assert opts.mcmc == MCMCOptions()
+    with pytest.raises(InputError, match="infer.mcmc.samples"):
+        resolve(method="mcmc", samples=10)
+    with pytest.raises(InputError, match="infer.mcmc.draws"):
+        resolve(draws=2)
+    with pytest.raises(InputError, match="infer.model"):
+        resolve(model="nonsense")
+    # the record's defaults are the TOML defaults
+    from mergeirl.config import defaults
+
+    assert InferOptions.from_table(defaults()["infer"]) == InferOptions()
+
+
+def test_infer_cli_refuses_a_flag_of_another_method(tmp_path, capsys):
+    (tmp_path / "run").mkdir()
+    rc = cli.main(["infer", str(tmp_path / "run"), "--method", "mcmc", "--samples", "10"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--samples" in err and "lw" in err and len(err.strip().splitlines()) == 1
+    rc = cli.main(["infer", str(tmp_path / "run"), "--draws", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--draws" in err and "at least 4" in err
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == []
+
+
+@pytest.mark.slow
+def test_infer_run_writes_an_arviz_readable_posterior(run_dir):
+    import xarray as xr
+
+    from mergeirl.inference import infer_run
+
+    out = infer_run(run_dir, chains=2, warmup=30, draws=10, compare=False, progress=False,
+                    seed=3)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["model"] == "thesis" and summary["method"] == "mcmc"
+    assert summary["settings"]["draws"] == 10 and summary["settings"]["seed"] == 3
+    assert out["posterior"].endswith("posterior.npz")
+    tree = xr.open_datatree(run_dir / "posterior.nc", engine="h5netcdf")
+    assert {"posterior", "sample_stats", "log_likelihood", "observed_data"} <= set(tree.children)
+    post = tree["posterior"]
+    assert post["policy"].shape[:2] == (2, 10)
+    with np.load(run_dir / "posterior.npz") as npz:
+        np.testing.assert_allclose(post["policy"].values.astype(np.float64).mean(axis=(0, 1)),
+                                   npz["policy_mean"], atol=1e-6)
+    ll = tree["log_likelihood"]["vehicle_loglik"].values
+    frames = tree["observed_data"]["frames"].values
+    assert ll.shape == (2, 10, frames.size) and np.all(ll <= 0)
+    # per-vehicle log-likelihoods add up to the total under each draw's policy
+    counts = tree["observed_data"]["counts"].values
+    pol = post["policy"].values.astype(np.float64)
+    total = np.einsum("sa,cdsa->cd", counts.reshape(-1, counts.shape[-1]),
+                      np.log(pol.reshape(2, 10, -1, counts.shape[-1])))
+    np.testing.assert_allclose(ll.sum(axis=2), total, rtol=1e-5)
+    # a likelihood-weighting run replaces the sampler's file, which would no longer match
+    infer_run(run_dir, method="lw", samples=200, progress=False)
+    assert not (run_dir / "posterior.nc").exists()
