@@ -65,7 +65,7 @@ def test_defaults_match_the_stage_functions():
             assert getattr(RECORDS[table](), key) == value, f"{table}.{key}"
     for method in ("lw", "mcmc"):
         opts = infer_options(cfg, method)[1]
-        assert opts == {"seed": 0, **getattr(InferOptions(), method).to_dict()}
+        assert opts == {"model": "thesis", "seed": 0, **getattr(InferOptions(), method).to_dict()}
 
 
 def test_file_and_overrides(tmp_path):

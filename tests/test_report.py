@@ -93,3 +93,47 @@ def test_report_command_bad_arguments(tmp_path, capsys, argv):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "error" in err
+
+
+def test_report_shows_rank_plots_models_side_by_side_and_scales(tmp_path, make_synthetic_run):
+    make_synthetic_run(tmp_path)
+    with np.load(tmp_path / "posterior.npz") as f:
+        post = {k: f[k] for k in f.files}
+    M, S, A = post["policy"].shape
+    rng = np.random.default_rng(0)
+    # four chains of three monitored entries; the second entry's chain 0 is stuck high
+    trace = rng.normal(0.3, 0.01, size=(4, 50, 3))
+    trace[0, :, 1] += 0.1
+    post.update(policy_trace=trace, monitored=np.array([[0, 1, 0], [0, 1, 1], [1, 2, 3]]))
+    io.save_npz(tmp_path / "posterior.npz", **post)
+    for model in ("thesis", "structured"):
+        pol = rng.dirichlet(np.ones(A), size=(M, S))
+        io.save_npz(tmp_path / f"posterior_model-{model}.npz", policy=pol,
+                    policy_mean=pol, reward_mean=np.log(pol), model=np.array(model))
+    summary = io.read_json(tmp_path / "summary.json")
+    summary["scales"] = {"values": {"sigma_V": 0.5, "tau_V": 0.01},
+                         "log_sd": {"sigma_V": 0.2, "tau_V": 1.5}}
+    io.write_json(tmp_path / "summary.json", summary)
+    html = report_run(tmp_path, dpi=40, progress=False).read_text()
+    for name in ("rank_plots", "models_policies", "models_rewards"):
+        assert (tmp_path / f"{name}.png").exists(), name
+        assert f"{name}.png" in html
+    assert "Scales of the structured model" in html and "sigma_V" in html
+    # the per-model files are not mistaken for independent runs of Fig 4.12
+    from mergeirl.report import _runs
+
+    assert all(not label.startswith("model-") for label, _ in _runs(tmp_path, post))
+
+
+def test_rank_entries_pick_the_worst_rhat():
+    from mergeirl.report import _rank_entries
+
+    rng = np.random.default_rng(1)
+    trace = rng.normal(size=(4, 200, 8))
+    trace[2, :, 5] += 3.0
+    got = _rank_entries({"policy_trace": trace, "monitored": np.tile(np.arange(8)[:, None], 3)})
+    assert got is not None
+    sub, labels, rhat = got
+    assert labels[0] == "section 5, state 5, action 5" and rhat[0] == max(rhat) > 1.3
+    assert sub.shape == (4, 200, 6)
+    assert _rank_entries({"policy_trace": trace[:1], "monitored": np.zeros((8, 3), int)}) is None

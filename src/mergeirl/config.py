@@ -166,10 +166,10 @@ def infer_options(cfg: Mapping[str, Any], method: str | None = None) -> tuple[st
     ``seed`` and the fields of the method's record (:mod:`mergeirl.inference.options`)."""
     record = stage_record(cfg, "infer")
     assert isinstance(record, InferOptions)
-    method = method or record.method
-    if method not in METHODS:
-        raise InputError(f"infer.method: must be one of {', '.join(METHODS)}, got {method!r}")
-    return method, {"seed": record.seed, **record.method_options(method).to_dict()}
+    if method is not None:
+        record = InferOptions.make({"method": method}, base=record)
+    return record.method, {"model": record.model, "seed": record.seed,
+                           **record.method_options().to_dict()}
 
 
 # -- a tiny TOML writer (values: bool, int, float, str; nested tables) ----------------------------

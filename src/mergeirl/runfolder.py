@@ -31,6 +31,8 @@ EXTRACT_JSON = "extract.json"
 SECTIONS_JSON = "sections.json"
 POSTERIOR_NPZ = "posterior.npz"
 POSTERIOR_NC = "posterior.nc"
+# posterior_model-NAME.npz: the latest posterior of each model (the report compares them)
+MODEL_POSTERIOR_PREFIX = "posterior_model-"
 SUMMARY_JSON = "summary.json"
 EVALUATION_JSON = "evaluation.json"
 REPORT_HTML = "report.html"

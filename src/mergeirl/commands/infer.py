@@ -19,9 +19,9 @@ HELP = "infer each task's reward and policy; write posterior.npz and summary.jso
 
 
 def _records() -> dict[str, Any]:
-    from mergeirl.inference.options import LWOptions, MCMCOptions
+    from mergeirl.inference.options import LWOptions, MCMCOptions, StructuredOptions
 
-    return {"lw": LWOptions, "mcmc": MCMCOptions}
+    return {"lw": LWOptions, "mcmc": MCMCOptions, "structured": StructuredOptions}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,19 +43,19 @@ def options_from_args(args: argparse.Namespace, base: Any = None) -> Any:
 
     opts = InferOptions.from_args(args, base=base)
     given: dict[str, Any] = {}
-    for method, cls in _records().items():
+    for table, cls in _records().items():
         for name, value in cls.given(args).items():
-            given.setdefault(name, (value, set()))[1].add(method)
+            given.setdefault(name, (value, set()))[1].add(table)
     record = opts.method_options()
     values = {}
-    for name, (value, methods) in given.items():
-        if opts.method not in methods:
-            flag = _records()[next(iter(methods))].flag_of(name)
-            raise InputError(f"{flag}: not an option of --method {opts.method} "
-                             f"(it belongs to {', '.join(sorted(methods))})")
+    for name, (value, tables) in given.items():
+        if opts.table not in tables:
+            flag = _records()[next(iter(tables))].flag_of(name)
+            raise InputError(f"{flag}: not an option of --model {opts.model} --method "
+                             f"{opts.method} (it is one of {', '.join(sorted(tables))})")
         values[name] = value
     sub = type(record).make(values, base=record, label=type(record).flag_of)
-    return dataclasses.replace(opts, **{opts.method: sub})  # type: ignore[arg-type]
+    return dataclasses.replace(opts, **{opts.table: sub})  # type: ignore[arg-type]
 
 
 def _fmt(value: Any, spec: str) -> str:

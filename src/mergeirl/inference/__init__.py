@@ -51,8 +51,8 @@ def resolve(options: InferOptions | None = None, **overrides: Any) -> InferOptio
     if overrides:
         record = opts.method_options()
         sub = type(record).make(overrides, base=record,  # type: ignore[attr-defined]
-                                label=lambda name: f"infer.{opts.method}.{name}")
-        opts = dataclasses.replace(opts, **{opts.method: sub})  # type: ignore[arg-type]
+                                label=lambda name: f"infer.{opts.table}.{name}")
+        opts = dataclasses.replace(opts, **{opts.table: sub})  # type: ignore[arg-type]
     return opts
 
 

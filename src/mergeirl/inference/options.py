@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 from mergeirl.options import OptionError, Options, option
 
-# (model, method) pairs that exist
-MODELS = ("thesis",)
+# (model, method) pairs that exist, and the [infer.*] table of each one's options
+MODELS = ("thesis", "structured")
 METHODS = ("mcmc", "lw")
-PAIRS = (("thesis", "mcmc"), ("thesis", "lw"))
+PAIRS = {("thesis", "mcmc"): "mcmc", ("thesis", "lw"): "lw", ("structured", "mcmc"): "structured"}
 DEFAULT_MODEL = "thesis"
 DEFAULT_METHOD = "mcmc"
 
@@ -104,6 +104,54 @@ class MCMCOptions(ThesisPrior, Backend):
     compare_draws: int = option(30, ge=4, cli=False, help="draws of each model-comparison fit")
 
 
+SCALE_MODES = ("fixed",)
+WHITEN_DTYPES = ("float64", "float32")
+
+
+@dataclass(frozen=True)
+class StructuredOptions(Backend):
+    """The structured value-space model under NUTS (:mod:`mergeirl.inference.structured`):
+    its prior and likelihood options, and the sampler's settings."""
+
+    TABLE = "infer.structured"
+
+    chains: int = option(4, ge=1, help="number of chains")
+    warmup: int = option(500, ge=1, help="warm-up iterations per chain")
+    draws: int = option(1000, ge=4, help="draws per chain")
+    max_tree_depth: int = option(6, ge=1, le=MAX_TREE_DEPTH, metavar="D",
+                                 help="NUTS tree depth, up to 2^D - 1 leapfrog steps a draw")
+    target_accept: float = option(0.8, gt=0, lt=1, cli=False,
+                                  help="NUTS's target acceptance probability")
+    soft: bool = option(True, cli=False,
+                        help="structured: the MaxEnt reward derivation u = V - logsumexp l "
+                             "(false: u = V - max l, the Bellman optimality form)")
+    temper: float = option(1.0, gt=0, le=1, cli=False,
+                           help="structured: power of the likelihood (1: the full one)")
+    ridge: float = option(0.01, gt=0, cli=False,
+                          help="structured: the grid field's ridge, relative to a neighbour's "
+                               "weight")
+    scale_prior: float = option(1.0, gt=0, cli=False,
+                                help="structured: sd of every scale's half-normal prior")
+    scales: str = option("fixed", choices=SCALE_MODES, cli=False,
+                         help="structured: the scales set by empirical Bayes (fixed)")
+    eb_maxiter: int = option(12, ge=1, cli=False,
+                             help="structured: iterations of the empirical-Bayes search")
+    derive_seed: int = option(0, ge=0, cli=False,
+                              help="structured: mixed into the seed of the conditional draws")
+    whiten_dtype: str = option("float64", choices=WHITEN_DTYPES, cli=False,
+                               help="structured: precision of the stored whitening matrix")
+    scale_values: tuple[float, ...] | None = option(None, cli=False,
+                                                    help="structured: the six scales by hand "
+                                                         "instead of empirical Bayes")
+
+    def check(self) -> None:
+        if self.scale_values is not None:
+            vals = tuple(float(v) for v in self.scale_values)
+            if len(vals) != 6 or not all(v > 0 for v in vals):
+                raise OptionError("scale_values", f"must be 6 positive numbers, got {vals}")
+            object.__setattr__(self, "scale_values", vals)
+
+
 @dataclass(frozen=True)
 class InferOptions(Options):
     """``[infer]``: which model and method, the seed, and each method's options."""
@@ -115,12 +163,19 @@ class InferOptions(Options):
     seed: int = option(0, ge=0, help="random seed")
     lw: LWOptions = option(LWOptions(), cli=False, help="likelihood weighting")
     mcmc: MCMCOptions = option(MCMCOptions(), cli=False, help="NUTS")
+    structured: StructuredOptions = option(StructuredOptions(), cli=False,
+                                           help="the structured model under NUTS")
 
     def check(self) -> None:
         if (self.model, self.method) not in PAIRS:
             raise OptionError("method", f"model {self.model!r} has no method {self.method!r} "
                                         f"(pairs: {', '.join('/'.join(p) for p in PAIRS)})")
 
-    def method_options(self, method: str | None = None) -> Options:
-        """The record of ``method`` (default: this one's)."""
-        return getattr(self, method or self.method)
+    @property
+    def table(self) -> str:
+        """The sub-table holding the options of this (model, method)."""
+        return PAIRS[(self.model, self.method)]
+
+    def method_options(self) -> Options:
+        """The record of this (model, method)'s options."""
+        return getattr(self, self.table)

@@ -11,6 +11,7 @@ policy and reward (tasks x states x actions), ``summary()`` (the JSON of ``summa
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -59,9 +60,12 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
                     "n_traj": np.asarray(n_traj).tolist(),
                     "frames_per_task": np.asarray(N).sum(axis=(1, 2)).astype(int).tolist()})
     summary.update(extra or {})
-    save_npz(run / rf.POSTERIOR_NPZ, method=np.array(result.method),
-             model=np.array(result.model), **result.arrays(), bounds=np.asarray(bounds),
-             counts=np.asarray(N))
+    arrays = {"method": np.array(result.method), "model": np.array(result.model),
+              **result.arrays(), "bounds": np.asarray(bounds), "counts": np.asarray(N)}
+    save_npz(run / rf.POSTERIOR_NPZ, **arrays)
+    # the latest fit of each model stays beside it, for the report's side-by-side figures
+    light = {k: v for k, v in arrays.items() if not k.endswith("_draws")}
+    save_npz(run / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz", **light)
     draws = getattr(result, "draws", None)
     nc = run / rf.POSTERIOR_NC
     if draws is not None:
@@ -75,3 +79,87 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
         nc.unlink()  # a sampler's file would not describe this result
     write_json(run / rf.SUMMARY_JSON, summary)
     return {**summary, "posterior": str(run / rf.POSTERIOR_NPZ)}
+
+
+@dataclass(frozen=True)
+class SamplerResult:
+    """The result of any model sampled by the shared NUTS driver
+    (:mod:`mergeirl.inference.nuts`): the posterior mean policy and reward, every draw, and
+    the diagnostics of :func:`mergeirl.inference.diagnostics.nuts_convergence` over the
+    policy entries of every visited state and every sampled scale."""
+
+    model: str
+    draws: Any  # nuts.Draws
+    policy_mean: np.ndarray
+    reward_mean: np.ndarray
+    policy_chains: np.ndarray
+    monitored: np.ndarray  # (K, 3) section, state, action
+    diagnostics: dict[str, Any]
+    settings: dict[str, Any]
+    extra: dict[str, Any]
+
+    method = "mcmc"
+
+    @property
+    def policy(self) -> np.ndarray:
+        """The policy predictions use: the posterior mean (the posterior predictive)."""
+        return self.policy_mean
+
+    @property
+    def policy_draws(self) -> np.ndarray:
+        return np.asarray(self.draws.values["policy"])
+
+    @property
+    def seconds(self) -> float:
+        return float(self.draws.seconds)
+
+    def summary(self) -> dict[str, Any]:
+        from mergeirl.inference import diagnostics as dg
+        from mergeirl.inference.nuts import sampler_stats
+
+        st = self.draws.settings
+        n = int(st.chains * st.draws)
+        out: dict[str, Any] = {
+            "model": self.model, "method": self.method, "sampler": "nuts",
+            "seed": int(self.draws.seed), "chains": int(st.chains), "warmup": int(st.warmup),
+            "draws": int(st.draws), "samples": n, "max_tree_depth": int(st.max_tree_depth),
+            "ess": self.diagnostics.get("policy_ess_min"), "max_weight": None,
+            "log_evidence": None, "seconds": self.seconds,
+            "samples_per_second": n / max(self.seconds, 1e-9),
+            "sampler_stats": sampler_stats(self.draws), "diagnostics": self.diagnostics,
+            "settings": self.settings, **self.extra,
+        }
+        if (w := dg.strict_warning(self.diagnostics)) is not None:
+            out["warning"] = w
+        return out
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of ``posterior.npz``: means, per-chain means, every policy and reward
+        draw (float32), the monitored entries' traces."""
+        pi = self.policy_draws
+        mon = self.monitored
+        out = {"reward_mean": self.reward_mean, "policy": self.policy,
+               "policy_mean": self.policy_mean, "policy_chains": self.policy_chains,
+               "policy_draws": pi.astype(np.float32),
+               "reward_draws": np.asarray(self.draws.values["reward"], dtype=np.float32),
+               "policy_trace": pi[:, :, mon[:, 0], mon[:, 1], mon[:, 2]].astype(np.float32),
+               "monitored": mon}
+        for name in self.draws.scale_names:
+            out[f"{name}_trace"] = np.asarray(self.draws.values[name])
+        return out
+
+
+def sampler_result(model: str, draws: Any, N: np.ndarray, *, settings: dict[str, Any],
+                   extra: dict[str, Any] | None = None) -> SamplerResult:
+    """Assemble a :class:`SamplerResult` from the driver's draws and the counts fitted."""
+    from mergeirl.inference import diagnostics as dg
+
+    mon = dg.monitored_entries(np.asarray(N), min_visits=1)
+    pi = np.asarray(draws.values["policy"])
+    scales = {name: np.asarray(draws.values[name]) for name in draws.scale_names}
+    diag = dg.nuts_convergence(pi[:, :, mon[:, 0], mon[:, 1], mon[:, 2]], scales, draws.stats,
+                               draws.settings.max_tree_depth)
+    diag["monitor_min_visits"] = 1
+    return SamplerResult(model=model, draws=draws, policy_mean=draws.mean("policy"),
+                         reward_mean=draws.mean("reward"), policy_chains=draws.chain_means("policy"),
+                         monitored=mon, diagnostics=diag, settings=settings, extra=extra or {})

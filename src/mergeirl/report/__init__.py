@@ -28,6 +28,7 @@ from mergeirl.runfolder import (
     EVALUATION_JSON,
     EXTRACT_JSON,
     MDP_JSON,
+    MODEL_POSTERIOR_PREFIX,
     POSTERIOR_NPZ,
     REPORT_HTML,
     SECTIONS_JSON,
@@ -52,6 +53,8 @@ EXTRACT_ROWS = ("rows_read", "lane_rows", "duplicates_dropped", "vehicles", "tra
                 "frames", "states_visited")
 # The middle of the thesis's merge section (Table 3.2: 440-840 ft), drawn by gap block.
 MERGE_Y = 640.0
+# Rank plots show this many policy entries (those with the largest R-hat).
+RANK_PLOT_ENTRIES = 6
 
 
 def _npz(path: Path) -> dict[str, np.ndarray]:
@@ -71,10 +74,20 @@ def _statespace(run: Path) -> StateSpace:
     return StateSpace.from_dict(meta["statespace"]) if meta and "statespace" in meta else thesis()
 
 
+def model_posteriors(run: Path) -> dict[str, dict[str, np.ndarray]]:
+    """The latest posterior of each model fitted in the run (``posterior_model-NAME.npz``,
+    written by :func:`mergeirl.inference.infer_run` beside ``posterior.npz``)."""
+    out = {}
+    for p in sorted(run.glob(f"{MODEL_POSTERIOR_PREFIX}*.npz")):
+        out[p.stem.removeprefix(MODEL_POSTERIOR_PREFIX)] = _npz(p)
+    return out
+
+
 def _runs(run: Path, post: dict[str, np.ndarray] | None) -> list[tuple[str, np.ndarray]]:
     """Policies of independent runs: extra posterior_seed*.npz files (with the main one), else
     the per-chain means ``policy_chains`` of an MCMC posterior."""
-    extra = sorted(p for p in run.glob("posterior_*.npz") if p.name != POSTERIOR_NPZ)
+    extra = sorted(p for p in run.glob("posterior_*.npz")
+                   if p.name != POSTERIOR_NPZ and not p.stem.startswith(MODEL_POSTERIOR_PREFIX))
     runs: list[tuple[str, np.ndarray]] = []
     if extra and post is not None and "policy" in post:
         runs.append(("main", post["policy"]))
@@ -227,6 +240,20 @@ def report_run(run: Path | str, *, options: ReportOptions | None = None, progres
         else:
             body += H.note("Fig 4.12: this run has no independent runs to compare (no "
                            "posterior_seed*.npz files and no per-chain policies).")
+    models = model_posteriors(run)
+    shapes = {k: v["policy"].shape for k, v in models.items() if "policy" in v}
+    if len(shapes) >= 2 and len(set(shapes.values())) == 1:
+        labels = list(shapes)
+        body += fig(F.runs_side_by_side([(k, models[k]["policy"]) for k in labels], bounds, ss,
+                                        "Policies of each model, side by side", seen),
+                    "models_policies", "Models: policies",
+                    "Each section's posterior mean policy under every model fitted to this "
+                    "run (" + ", ".join(labels) + "), side by side." + grey)
+        body += fig(F.runs_side_by_side([(k, models[k]["reward_mean"]) for k in labels], bounds,
+                                        ss, "Rewards of each model, side by side", seen),
+                    "models_rewards", "Models: rewards",
+                    "The same for the posterior mean reward (each row coloured by its own "
+                    "min..max: rewards of different models are on different scales)." + grey)
     blocks.append(("posterior", "Rewards and policies (Ch. 4)", body))
 
     # -- data support (Fig 5.1) -------------------------------------------------------------------
@@ -255,6 +282,15 @@ def report_run(run: Path | str, *, options: ReportOptions | None = None, progres
                         "section, with split R-hat.  Chains that mix overlap; chains at "
                         "different levels have not converged (docs/inference.md, 'What mixes and what "
                         "does not').")
+        ranks = _rank_entries(post)
+        if ranks is not None:
+            trace, labels, rhat = ranks
+            body += fig(F.rank_plots(trace, labels, rhat), "rank_plots", "Rank plots",
+                        "For the policy entries whose rank-normalised R-hat is largest, each "
+                        "chain's histogram of its draws' ranks among all draws (Vehtari et al. "
+                        "2021).  Flat, overlapping histograms: the chains sample the same "
+                        "distribution.")
+        body += _scales(summary)
     else:
         body = H.note("No summary.json: run `mergeirl infer`.")
     blocks.append(("diagnostics", "Inference diagnostics", body))
@@ -362,3 +398,42 @@ def _evaluation(ev: dict[str, Any]) -> str:
                         ("section-bound error (ft)", truth.get("bound_error_ft")),
                         ("section count difference", truth.get("count_difference"))])
     return out
+
+
+def _rank_entries(post: dict[str, np.ndarray] | None
+                  ) -> tuple[np.ndarray, list[str], list[float]] | None:
+    """The traces, labels and R-hat of the monitored policy entries with the largest R-hat."""
+    if post is None or "policy_trace" not in post or "monitored" not in post:
+        return None
+    trace = np.asarray(post["policy_trace"], dtype=np.float64)
+    if trace.ndim != 3 or trace.shape[0] < 2 or trace.shape[2] == 0:
+        return None
+    from mergeirl.inference.diagnostics import rank_rhat
+
+    rhat = rank_rhat(trace)
+    worst = np.argsort(-rhat, kind="stable")[:RANK_PLOT_ENTRIES]
+    mon = np.asarray(post["monitored"])
+    labels = [f"section {mon[k, 0]}, state {mon[k, 1]}, action {mon[k, 2]}" for k in worst]
+    return trace[:, :, worst], labels, [float(rhat[k]) for k in worst]
+
+
+def _scales(summary: dict[str, Any]) -> str:
+    """The structured model's scales: empirical-Bayes values, or their posterior."""
+    scales = summary.get("scales")
+    diag = (summary.get("diagnostics") or {}).get("scales") or {}
+    rows = []
+    if isinstance(scales, dict):
+        sd = scales.get("log_sd") or {}
+        for name, value in (scales.get("values") or {}).items():
+            rows.append((name, f"{value:.4g}", "empirical Bayes (fixed)",
+                         f"{sd[name]:.3g}" if name in sd and sd[name] is not None else "-"))
+    for name, d in diag.items():
+        rows.append((name, ", ".join(f"{v:.4g}" for v in d.get("mean", [])), "posterior mean",
+                     ", ".join(f"{v:.3g}" for v in d.get("rhat", []))))
+    if not rows:
+        return ""
+    return ("<h3>Scales of the structured model</h3>"
+            + H.table(["scale", "value", "how", "sd of log-scale / R-hat"], rows)
+            + H.note("tau near zero: one policy for the whole road (the thesis's hypothesis "
+                     "in one number); a large sigma_eta against sigma_V: the choices are "
+                     "explained without looking ahead."))

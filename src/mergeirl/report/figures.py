@@ -243,3 +243,37 @@ def counts_log(N: np.ndarray, names: Sequence[str], ss: StateSpace) -> Figure:
     fig.subplots_adjust(left=0.07, right=0.99, top=1 - 0.75 / fig.get_figheight(),
                         bottom=0.45 / fig.get_figheight(), hspace=0.45)
     return fig
+
+
+def rank_plots(trace: np.ndarray, labels: Sequence[str], rhat: Sequence[float],
+               bins: int = 20) -> Figure:
+    """Rank plots (Vehtari et al. 2021, Sec. 4.2): for each quantity, the histogram of each
+    chain's draws' ranks among all chains' draws.  Chains that sample the same distribution
+    give flat, overlapping histograms; a chain stuck high or low shows as a slope.
+    ``trace`` is (chains, draws, K)."""
+    from scipy.stats import rankdata
+
+    trace = np.asarray(trace, dtype=np.float64)
+    C, D, K = trace.shape
+    cols = min(K, 3)
+    rows = -(-K // cols)
+    fig = Figure(figsize=(3.3 * cols, 2.1 * rows + 0.6))
+    axes = fig.subplots(rows, cols, squeeze=False)
+    edges = np.linspace(0, C * D, bins + 1)
+    for k in range(rows * cols):
+        ax = axes[k // cols, k % cols]
+        if k >= K:
+            ax.set_visible(False)
+            continue
+        ranks = rankdata(trace[:, :, k].ravel()).reshape(C, D)
+        for c in range(C):
+            ax.stairs(np.histogram(ranks[c], edges)[0], edges, lw=0.9, label=f"chain {c}")
+        ax.axhline(D / bins, color="0.4", lw=0.6, ls="--")
+        ax.set_title(f"{labels[k]}  (R-hat {rhat[k]:.3g})", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.set_yticks([])
+    axes[0, 0].legend(fontsize=6, loc="best")
+    fig.suptitle("Rank plots of the policy entries with the largest R-hat (flat = mixing)",
+                 fontsize=9)
+    fig.subplots_adjust(left=0.04, right=0.99, top=0.86, bottom=0.08, wspace=0.15, hspace=0.6)
+    return fig
