@@ -3,6 +3,7 @@ diagnostics (mergeirl.inference.diagnostics), the one infer stage and posterior.
 
 from __future__ import annotations
 
+import contextlib
 import json
 
 import numpy as np
@@ -56,7 +57,7 @@ def test_driver_samples_any_model_reproducibly():
         assert a.stats[key].shape == (2, 300)
     # the posterior mean is the mean of the per-chain means
     np.testing.assert_allclose(a.mean("x"), a.chain_means("x").mean(axis=0))
-    stats = nuts.sampler_stats(a)
+    stats = dg.sampler_stats(a.stats, a.settings.max_tree_depth)
     assert len(stats["ebfmi"]) == 2 and min(stats["ebfmi"]) > 0.3
     assert sum(stats["divergences"]) == 0
 
@@ -150,8 +151,9 @@ def test_infer_run_writes_an_arviz_readable_posterior(run_dir):
 
     from mergeirl.inference import infer_run
 
+    # the logit chart: pure JAX, so the test's time is compilation, not host callbacks
     out = infer_run(run_dir, chains=2, warmup=30, draws=10, compare=False, progress=False,
-                    seed=3)
+                    seed=3, chart="logits", max_tree_depth=4)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["model"] == "thesis" and summary["method"] == "mcmc"
     assert summary["settings"]["draws"] == 10 and summary["settings"]["seed"] == 3
@@ -175,3 +177,81 @@ def test_infer_run_writes_an_arviz_readable_posterior(run_dir):
     # a likelihood-weighting run replaces the sampler's file, which would no longer match
     infer_run(run_dir, method="lw", samples=200, progress=False)
     assert not (run_dir / "posterior.nc").exists()
+
+
+@pytest.mark.slow
+def test_structured_model_end_to_end_on_a_run_folder(run_dir):
+    import xarray as xr
+
+    from mergeirl.inference import infer_run
+
+    # scales given (no empirical-Bayes search) and short trajectories: the test's time is
+    # the run folder's round trip, not the benchmark's sampling
+    infer_run(run_dir, model="structured", chains=2, warmup=60, draws=60, seed=5,
+              max_tree_depth=5, scale_values=(3.0, 3.0, 0.6, 1.4, 0.5, 0.35), progress=False)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["model"] == "structured" and summary["method"] == "mcmc"
+    assert summary["seed"] == 5 and summary["settings"]["model"] == "structured"
+    d = summary["diagnostics"]
+    for key in ("policy_rhat_max", "policy_ess_min", "policy_ess_tail_min", "scale_rhat_max",
+                "scale_ess_min", "divergences", "ebfmi_min", "converged"):
+        assert key in d, key
+    assert d["monitored_entries"] > 0 and d["monitor_min_visits"] == 1
+    assert summary["scales"]["values"]["tau_eta"] == 1.4 and summary["scales"]["how"] == "given"
+    assert set(summary["scales"]["values"]) == {"sigma_V", "tau_V", "sigma_eta", "tau_eta",
+                                                "sigma_kappa", "tau_kappa"}
+    with np.load(run_dir / "posterior.npz") as f:
+        assert str(f["model"]) == "structured"
+        M, S, A = f["policy_mean"].shape
+        assert f["policy_draws"].shape == (2, 60, M, S, A) == f["reward_draws"].shape
+        np.testing.assert_allclose(f["policy_mean"].sum(axis=2), 1.0, atol=1e-6)
+        np.testing.assert_allclose(f["policy_draws"].astype(np.float64).mean(axis=(0, 1)),
+                                   f["policy_mean"], atol=1e-5)
+        assert f["reward_mean"].shape == (M, S, A)
+    assert (run_dir / "posterior_model-structured.npz").exists()
+    tree = xr.open_datatree(run_dir / "posterior.nc", engine="h5netcdf")
+    assert tree["log_likelihood"]["vehicle_loglik"].shape[:2] == (2, 60)
+    assert tree.attrs["model"] == "structured"
+
+
+def test_structured_bad_input_is_one_line_and_writes_nothing(run_dir, tmp_path, capsys):
+    before = sorted(p.name for p in run_dir.iterdir())
+    # a flag of another method, an unknown model
+    for argv, word in ((["--model", "structured", "--samples", "5"], "--samples"),
+                       (["--model", "nonsense"], "--model")):
+        with pytest.raises(SystemExit) if word == "--model" else contextlib.nullcontext():
+            rc = cli.main(["infer", str(run_dir), *argv])
+            assert rc == 2
+        err = capsys.readouterr().err
+        assert word in err and len(err.strip().splitlines()) == 1
+    # a run folder without sections.json
+    (run_dir / "sections.json").rename(tmp_path / "sections.json")
+    assert cli.main(["infer", str(run_dir), "--model", "structured", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "sections.json" in err and "mergeirl sections" in err
+    (tmp_path / "sections.json").rename(run_dir / "sections.json")
+    # and without the MDP
+    (run_dir / "mdp.npz").rename(tmp_path / "mdp.npz")
+    assert cli.main(["infer", str(run_dir), "--model", "structured", "--no-progress"]) == 2
+    assert "mdp.npz" in capsys.readouterr().err
+    (tmp_path / "mdp.npz").rename(run_dir / "mdp.npz")
+    assert sorted(p.name for p in run_dir.iterdir()) == before
+    # a config key that does not belong to the model
+    from mergeirl.config import load_config
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[infer]\nmodel = "structured"\n[infer.structured]\nsamples = 5\n')
+    with pytest.raises(InputError, match="infer.structured.samples: unknown"):
+        load_config(bad)
+
+
+
+def test_only_the_thesis_nuts_runs_the_model_comparison():
+    from mergeirl.inference import compare_options
+
+    assert compare_options(resolve()) is not None
+    cheap = compare_options(resolve(chains=3, draws=50))
+    assert cheap.mcmc.chains == 1 and cheap.mcmc.draws == 30 and not cheap.mcmc.compare
+    assert compare_options(resolve(method="lw")) is None
+    assert compare_options(resolve(compare=False)) is None
+    assert compare_options(resolve(model="structured")) is None

@@ -209,13 +209,12 @@ def target_density(target: Target, options: MCMCOptions) -> nuts.Density:
 def run_chain(args: tuple) -> dict:
     """One chain of the shipped sampler's NUTS on a variant (same start, settings, seeds)."""
     variant, chain, seed, depth, warmup, draws, data = args
-    from mergeirl.inference.thesis.mcmc import settings_of
 
     target = variant_target(variant, data["N"], data["mdp"])
     opts = MCMCOptions(warmup=warmup, draws=draws, max_tree_depth=depth)
     t0 = time.perf_counter()
     res = nuts.run_chain(chain, build=lambda _, options: target_density(target, options),
-                         data=None, options=opts, settings=settings_of(opts), seed=seed)
+                         data=None, options=opts, settings=opts.nuts_settings(), seed=seed)
     seconds = time.perf_counter() - t0
     xs, extra = res["values"]["x"], res["stats"]
     pis, cs, rhos = zip(*(target.policy(x) for x in xs), strict=True)

@@ -31,8 +31,9 @@ AUTO = "auto"  # TOML spelling of None for numbers
 EMPTY = ""  # TOML spelling of None for strings
 
 
-class OptionError(ValueError):
-    """A bad option value; :class:`Options` turns it into an InputError naming the option."""
+class OptionError(InputError):
+    """A bad option value (an :class:`~mergeirl.errors.InputError`); :meth:`Options.make`
+    re-raises it naming the option as the user wrote it (``table.key`` or ``--flag``)."""
 
     def __init__(self, name: str, message: str) -> None:
         super().__init__(f"{name}: {message}")

@@ -90,7 +90,7 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
                              lambda: sections_run(run, **stage_options(cfg, "sections"),
                                                   progress=progress),
                              lambda s: "bounds " + ", ".join(f"{lo:g}-{hi:g}" for lo, hi in s["bounds"]))
-    out["infer"] = _stage(3, f"infer ({method})", progress,
+    out["infer"] = _stage(3, f"infer ({fit_opts['model']}, {method})", progress,
                           lambda: infer_run(run, stage_record(cfg, "infer"),  # type: ignore[arg-type]
                                             progress=progress))
     if isinstance(out["infer"], dict) and out["infer"].get("warning"):

@@ -9,12 +9,14 @@ HELP = "simulate three-section traffic with known rewards and run the whole pipe
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from mergeirl.inference.options import METHODS
+    from mergeirl.inference.options import METHODS, MODELS
 
     parser.add_argument("--run", metavar="DIR", default="runs/demo",
                         help="run folder (default runs/demo); the data go to DIR/data")
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of the simulation and every stage, at least 0 (default 0)")
+    parser.add_argument("--model", choices=MODELS, default=None,
+                        help="reward model (default: the config's, thesis)")
     parser.add_argument("--method", choices=METHODS, default=None,
                         help="inference method (default mcmc: NUTS over log-Gamma rewards; see its R-hat)")
     parser.add_argument("--vehicles", type=int, default=None, metavar="N",
@@ -34,7 +36,7 @@ def main(args: argparse.Namespace) -> int:
 
     if args.vehicles is not None:  # checked here, before anything is written
         SimulateOptions.make({"n_vehicles": args.vehicles}, label=SimulateOptions.flag_of)
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, {"infer.model": args.model})
     if args.seed is not None:
         set_seed(cfg, args.seed, name="--seed")  # checked here, before anything is written
     report = demo(args.run, seed=args.seed, method=args.method, n_vehicles=args.vehicles,

@@ -12,7 +12,7 @@ HELP = "run every stage on NGSIM files with one TOML config (defaults: the thesi
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from mergeirl.inference.options import METHODS
+    from mergeirl.inference.options import METHODS, MODELS
 
     parser.add_argument("inputs", nargs="+", metavar="INPUT",
                         help="NGSIM native text or combined csv files")
@@ -20,6 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", default=None,
                         help="TOML config ([extract], [sections], [infer], [evaluate], [report]); "
                              "the resolved one is written to DIR/config.toml")
+    parser.add_argument("--model", choices=MODELS, default=None,
+                        help="reward model (default: the config's, thesis)")
     parser.add_argument("--method", choices=METHODS, default=None,
                         help="inference method (default: the config's, mcmc)")
     parser.add_argument("--seed", type=int, default=None,
@@ -40,7 +42,8 @@ def main(args: argparse.Namespace) -> int:
     # every option is checked here, before the run folder or its config.toml is written
     if args.truth is not None and not Path(args.truth).is_file():
         raise InputError(f"--truth: {args.truth}: file not found")
-    cfg = load_config(args.config, {"infer.method": args.method, "evaluate.truth": args.truth})
+    cfg = load_config(args.config, {"infer.model": args.model, "infer.method": args.method,
+                                    "evaluate.truth": args.truth})
     if args.seed is not None:
         set_seed(cfg, args.seed, name="--seed")
     out = run_pipeline(args.inputs, args.run, cfg, progress=not args.quiet)

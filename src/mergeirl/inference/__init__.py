@@ -5,7 +5,9 @@ Models and methods (``model``/``method`` of :class:`~mergeirl.inference.options.
 * the thesis's model (:mod:`mergeirl.inference.thesis`) by likelihood weighting from the
   prior (``method="lw"``, Figs 4.4-4.6; :mod:`mergeirl.inference.lw`) or by NUTS
   (``method="mcmc"``; :mod:`mergeirl.inference.thesis.mcmc` over the shared driver
-  :mod:`mergeirl.inference.nuts`).
+  :mod:`mergeirl.inference.nuts`);
+* the structured value-space model (``model="structured"``, beyond the thesis;
+  :mod:`mergeirl.inference.structured`) by NUTS over the same driver.
 
 The algorithms: :mod:`.lw` (likelihood weighting, streamed and checkpointed), :mod:`.nuts`
 (one NUTS driver for every model), :mod:`.diagnostics` (R-hat, ESS, E-BFMI, face pattern),
@@ -76,10 +78,19 @@ def _fit_thesis_mcmc(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, opts: InferOpt
     return mcmc.fit(N, n_traj, mdp, opts.mcmc, seed=opts.seed, progress=progress)
 
 
+def _fit_structured(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, opts: InferOptions, *,
+                    progress: bool, checkpoint: Path | None, restart: bool) -> Posterior:
+    from mergeirl.inference import structured
+
+    return structured.fit(N, n_traj, mdp, opts.structured, seed=opts.seed,  # type: ignore[no-any-return]
+                          progress=progress)
+
+
 # (model, method) -> the function that fits it
 FITTERS: dict[tuple[str, str], Callable[..., Posterior]] = {
     ("thesis", "lw"): _fit_lw,
     ("thesis", "mcmc"): _fit_thesis_mcmc,
+    ("structured", "mcmc"): _fit_structured,
 }
 
 
@@ -99,7 +110,8 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: InferOptions | Non
 
 def compare_options(opts: InferOptions) -> InferOptions | None:
     """The cheaper fits of the model comparison (None: the method has none)."""
-    if opts.method != "mcmc" or not opts.mcmc.compare:
+    # the thesis's NUTS only (the structured model's comparison is a longer fit per K)
+    if (opts.model, opts.method) != ("thesis", "mcmc") or not opts.mcmc.compare:
         return None
     m = opts.mcmc
     return dataclasses.replace(opts, mcmc=dataclasses.replace(
@@ -126,6 +138,10 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
     run = rf.require_run(run)
     traj = rf.load_trajectories(run)
     mdp = rf.load_mdp(run)
+    if opts.model != "thesis" and not (run / rf.SECTIONS_JSON).exists():
+        # the thesis's model keeps its whole-road fallback; the others need the sections
+        raise InputError(f"{run / rf.SECTIONS_JSON}: not found (run `mergeirl sections` "
+                         f"first: model {opts.model!r} is fitted per section)")
     bounds = rf.load_bounds(run)
     N, n_traj = task_counts(traj, bounds, mdp.n_states, mdp.n_actions)
     if N.sum() == 0:

@@ -262,3 +262,22 @@ def strict_warning(diagnostics: dict[str, Any]) -> str | None:
             f"max {f('scale_rhat_max')}, ESS min {f('scale_ess_min')}; "
             f"{diagnostics.get('divergences')} divergences, E-BFMI min {f('ebfmi_min')} (want "
             f"R-hat <= {RHAT_STRICT}, ESS >= {ESS_STRICT:g}, E-BFMI >= {EBFMI_OK})")
+
+
+def sampler_stats(stats: dict[str, np.ndarray], max_tree_depth: int) -> dict[str, Any]:
+    """Per-chain NUTS statistics for ``summary.json`` from numpyro's extra fields (chains,
+    draws): acceptance, final step size, mean steps, divergences, the share of draws cut at
+    the tree depth (Stan's ``treedepth__`` warning), and E-BFMI where the energy is kept."""
+    steps = np.asarray(stats["num_steps"])
+    out = {
+        "accept_prob": np.asarray(stats["accept_prob"]).mean(axis=1).tolist(),
+        "step_size": np.asarray(stats["adapt_state.step_size"])[:, -1].tolist(),
+        "num_steps_mean": steps.mean(axis=1).tolist(),
+        "divergences": np.asarray(stats["diverging"]).sum(axis=1).astype(int).tolist(),
+        # draws whose trajectory stopped at the tree-depth limit, not at a U-turn
+        "tree_depth_saturation": np.mean(steps >= 2 ** max_tree_depth - 1,
+                                         axis=1).astype(float).tolist(),
+    }
+    if "energy" in stats:
+        out["ebfmi"] = ebfmi(np.asarray(stats["energy"])).tolist()
+    return out

@@ -163,21 +163,16 @@ def sample(build: Callable[[Any, Any], Density], data: Any, options: Any,
                  seconds=time.perf_counter() - t0, scale_names=scale_names)
 
 
-def sampler_stats(draws: Draws) -> dict[str, Any]:
-    """Per-chain NUTS statistics for ``summary.json``: acceptance, final step size, mean
-    steps, divergences, the share of draws cut at the tree depth, and E-BFMI."""
-    st, depth = draws.stats, draws.settings.max_tree_depth
-    steps = np.asarray(st["num_steps"])
-    out = {
-        "accept_prob": np.asarray(st["accept_prob"]).mean(axis=1).tolist(),
-        "step_size": np.asarray(st["adapt_state.step_size"])[:, -1].tolist(),
-        "num_steps_mean": steps.mean(axis=1).tolist(),
-        "divergences": np.asarray(st["diverging"]).sum(axis=1).astype(int).tolist(),
-        # draws whose trajectory stopped at the tree-depth limit, not at a U-turn
-        "tree_depth_saturation": np.mean(steps >= 2 ** depth - 1, axis=1).astype(float).tolist(),
-    }
-    if "energy" in st:
-        from mergeirl.inference.diagnostics import ebfmi
-
-        out["ebfmi"] = ebfmi(np.asarray(st["energy"])).tolist()
-    return out
+def run_model(prepare: Callable[..., Any], build: Callable[[Any, Any], Density], N: Any,
+              n_traj: Any, mdp: Any, options: Any, *, seed: int = 0,
+              workers: int | None = None, scheduler: str | None = None,
+              progress: bool = True) -> tuple[Any, Draws]:
+    """A model module's ``prepare`` on the counts, then :func:`sample` of its ``build`` with
+    the record's NUTS settings (``options.nuts_settings()``) and backend (``workers`` /
+    ``scheduler`` given here win over the record's); returns ``(data, draws)``."""
+    data = prepare(N, n_traj, mdp, options)
+    draws = sample(build, data, options, options.nuts_settings(), seed=seed,
+                   workers=workers if workers is not None else options.workers,
+                   scheduler=scheduler if scheduler is not None else options.scheduler,
+                   progress=progress)
+    return data, draws

@@ -9,6 +9,7 @@ and ``[infer.mcmc]`` (:class:`MCMCOptions`, NUTS over the thesis's posterior).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from mergeirl.options import OptionError, Options, option
 
@@ -68,21 +69,34 @@ class LWOptions(ThesisPrior, Backend):
 
 
 @dataclass(frozen=True)
-class MCMCOptions(ThesisPrior, Backend):
+class NUTSOptions(Backend):
+    """How long and how the NUTS chains run (:class:`mergeirl.inference.nuts.NUTSSettings`);
+    the defaults are the thesis model's, a model's record may override them."""
+
+    chains: int = option(2, ge=1, help="number of chains")
+    warmup: int = option(150, ge=1, help="warm-up iterations per chain")
+    draws: int = option(100, ge=4, help="draws per chain")
+    max_tree_depth: int = option(5, ge=1, le=MAX_TREE_DEPTH, metavar="D",
+                                 help="NUTS tree depth, up to 2^D - 1 leapfrog steps a draw "
+                                      "(deeper mixes better, docs/inference.md)")
+    target_accept: float = option(0.8, gt=0, lt=1, cli=False,
+                                  help="NUTS's target acceptance probability")
+
+    def nuts_settings(self) -> Any:
+        from mergeirl.inference.nuts import NUTSSettings
+
+        return NUTSSettings(chains=self.chains, warmup=self.warmup, draws=self.draws,
+                            max_tree_depth=self.max_tree_depth, target_accept=self.target_accept)
+
+
+@dataclass(frozen=True)
+class MCMCOptions(ThesisPrior, NUTSOptions):
     """NUTS over the thesis's posterior (:mod:`mergeirl.inference.thesis`)."""
 
     TABLE = "infer.mcmc"
 
     chart: str = option("rewards", choices=CHARTS,
                         help="mcmc: NUTS over log-Gamma rewards or policy logits")
-    chains: int = option(2, ge=1, help="mcmc: number of chains")
-    warmup: int = option(150, ge=1, help="mcmc: warm-up iterations per chain")
-    draws: int = option(100, ge=4, help="mcmc: draws per chain")
-    max_tree_depth: int = option(5, ge=1, le=MAX_TREE_DEPTH, metavar="D",
-                                 help="mcmc: NUTS tree depth, up to 2^D - 1 leapfrog steps a "
-                                      "draw (deeper mixes better, docs/inference.md)")
-    target_accept: float = option(0.8, gt=0, lt=1, cli=False,
-                                  help="NUTS's target acceptance probability")
     divide: bool = option(False, help="divide each task's log-likelihood by its number of "
                                       "trajectories (the thesis's; off: the full likelihood)")
     # log|det(I - gamma P_greedy)| is piecewise constant: it jumps whenever a state's greedy
@@ -104,24 +118,23 @@ class MCMCOptions(ThesisPrior, Backend):
     compare_draws: int = option(30, ge=4, cli=False, help="draws of each model-comparison fit")
 
 
-SCALE_MODES = ("fixed",)
+SCALE_MODES = ("fixed", "sample")
 WHITEN_DTYPES = ("float64", "float32")
 
 
 @dataclass(frozen=True)
-class StructuredOptions(Backend):
+class StructuredOptions(NUTSOptions):
     """The structured value-space model under NUTS (:mod:`mergeirl.inference.structured`):
     its prior and likelihood options, and the sampler's settings."""
 
     TABLE = "infer.structured"
 
+    # 1,000 draws a chain: the folded (tail) half of the rank-normalised R-hat needs them
+    # to stay below 1.01 over every visited state's policy entries (docs/inference.md)
     chains: int = option(4, ge=1, help="number of chains")
-    warmup: int = option(500, ge=1, help="warm-up iterations per chain")
     draws: int = option(1000, ge=4, help="draws per chain")
-    max_tree_depth: int = option(6, ge=1, le=MAX_TREE_DEPTH, metavar="D",
+    max_tree_depth: int = option(8, ge=1, le=MAX_TREE_DEPTH, metavar="D",
                                  help="NUTS tree depth, up to 2^D - 1 leapfrog steps a draw")
-    target_accept: float = option(0.8, gt=0, lt=1, cli=False,
-                                  help="NUTS's target acceptance probability")
     soft: bool = option(True, cli=False,
                         help="structured: the MaxEnt reward derivation u = V - logsumexp l "
                              "(false: u = V - max l, the Bellman optimality form)")
@@ -133,13 +146,15 @@ class StructuredOptions(Backend):
     scale_prior: float = option(1.0, gt=0, cli=False,
                                 help="structured: sd of every scale's half-normal prior")
     scales: str = option("fixed", choices=SCALE_MODES, cli=False,
-                         help="structured: the scales set by empirical Bayes (fixed)")
+                         help="structured: the scales set by empirical Bayes (fixed) or "
+                              "sampled with the field (sample; does not mix)")
     eb_maxiter: int = option(12, ge=1, cli=False,
                              help="structured: iterations of the empirical-Bayes search")
     derive_seed: int = option(0, ge=0, cli=False,
                               help="structured: mixed into the seed of the conditional draws")
-    whiten_dtype: str = option("float64", choices=WHITEN_DTYPES, cli=False,
-                               help="structured: precision of the stored whitening matrix")
+    whiten_dtype: str = option("float32", choices=WHITEN_DTYPES, cli=False,
+                               help="structured: precision of the stored whitening matrix "
+                                    "(float32: 2.4x faster, exact for the density it computes)")
     scale_values: tuple[float, ...] | None = option(None, cli=False,
                                                     help="structured: the six scales by hand "
                                                          "instead of empirical Bayes")

@@ -115,7 +115,6 @@ class SamplerResult:
 
     def summary(self) -> dict[str, Any]:
         from mergeirl.inference import diagnostics as dg
-        from mergeirl.inference.nuts import sampler_stats
 
         st = self.draws.settings
         n = int(st.chains * st.draws)
@@ -126,7 +125,8 @@ class SamplerResult:
             "ess": self.diagnostics.get("policy_ess_min"), "max_weight": None,
             "log_evidence": None, "seconds": self.seconds,
             "samples_per_second": n / max(self.seconds, 1e-9),
-            "sampler_stats": sampler_stats(self.draws), "diagnostics": self.diagnostics,
+            "sampler_stats": dg.sampler_stats(self.draws.stats, st.max_tree_depth),
+            "diagnostics": self.diagnostics,
             "settings": self.settings, **self.extra,
         }
         if (w := dg.strict_warning(self.diagnostics)) is not None:

@@ -56,12 +56,6 @@ def build(data: dict[str, Any], options: MCMCOptions) -> nuts.Density:
     return (logreward.build if options.chart == "rewards" else logits.build)(data, options)
 
 
-def settings_of(options: MCMCOptions) -> nuts.NUTSSettings:
-    return nuts.NUTSSettings(chains=options.chains, warmup=options.warmup, draws=options.draws,
-                             max_tree_depth=options.max_tree_depth,
-                             target_accept=options.target_accept)
-
-
 @dataclass(frozen=True)
 class MCMCResult:
     """Posterior summaries (tasks x states x actions unless noted) and diagnostics."""
@@ -79,7 +73,7 @@ class MCMCResult:
     policy_trace: np.ndarray  # (chains, draws, K) monitored policy entries
     face_trace: np.ndarray  # (chains, draws, M) rewards below FACE_RHO per task
     monitored: np.ndarray  # (K, 3) task, state, action of each monitored entry
-    sampler: dict[str, Any]  # per-chain NUTS statistics (nuts.sampler_stats)
+    sampler: dict[str, Any]  # per-chain NUTS statistics (diagnostics.sampler_stats)
     diagnostics: dict[str, Any]
     options: MCMCOptions
     seed: int
@@ -142,11 +136,8 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: MCMCOptions | None
     not what they return.
     """
     opts = MCMCOptions.make(overrides, base=options or MCMCOptions())
-    data = prepare(N, n_traj, mdp, opts)
-    draws = nuts.sample(build, data, opts, settings_of(opts), seed=seed,
-                        workers=workers if workers is not None else opts.workers,
-                        scheduler=scheduler if scheduler is not None else opts.scheduler,
-                        progress=progress)
+    data, draws = nuts.run_model(prepare, build, N, n_traj, mdp, opts, seed=seed,
+                                 workers=workers, scheduler=scheduler, progress=progress)
     return result_of(draws, data["N"], opts)
 
 
@@ -161,7 +152,7 @@ def result_of(draws: nuts.Draws, N: np.ndarray, options: MCMCOptions) -> MCMCRes
     face_trace = (draws.values["reward"] < dg.FACE_RHO).sum(axis=(3, 4)).astype(np.float64)
     diag = dg.convergence(ptrace, c_trace, N[mon[:, 0], mon[:, 1], mon[:, 2]])
     diag.update(dg.face_pattern(face_trace))
-    sampler = nuts.sampler_stats(draws)
+    sampler = dg.sampler_stats(draws.stats, draws.settings.max_tree_depth)
     diag["max_tree_depth"] = options.max_tree_depth
     diag["tree_depth_saturation"] = sampler["tree_depth_saturation"]
     return MCMCResult(

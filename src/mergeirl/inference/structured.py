@@ -1,0 +1,664 @@
+"""The structured reward model: hierarchical value-space IRL, sampled by NUTS (beyond the thesis).
+
+Model (per section m = 1..M; Bajgar et al. 2024, "Walking the values in Bayesian inverse
+reinforcement learning", for sampling in value space instead of reward space)
+----------------------------------------------------------------------------------------
+* ``V_m`` -- one value per state, mean zero over states;
+* ``kappa_m(a)`` -- a per-action cost, centred over actions;
+* ``eta_m(s, a)`` -- state-dependent action preferences, centred over actions in every
+  state, one smooth field over the (gap, relvel) grid per action;
+* logits ``l_m(s, a) = kappa_m(a) + eta_m(s, a) + gamma sum_s' T(s'|s, a) V_m(s')``,
+  policy ``pi_m = softmax_a l_m``, log-likelihood ``temper * sum N_m log pi_m``.
+
+Gauges.  Softmax ignores a per-state constant, so (i) the action-mean of ``eta_m(s, .)``
+and of ``kappa_m`` are not identified by the likelihood: both are centred over actions,
+written in an orthonormal basis ``H`` (A x (A-1), columns orthogonal to 1, a Helmert basis)
+as ``eta_m(s, .) = H e_m(s)``, ``kappa_m = H k_m``; (ii) a constant added to ``V_m`` shifts
+every logit of a state equally (rows of T sum to 1): ``V_m`` is projected to mean zero.
+What the data identify is the policy, i.e. the centred logits
+``h_m(s) = H^T l_m(s, .) = k_m + e_m(s) + gamma H^T (T V_m)(s, .)`` at the visited cells.
+``V_m`` itself (the reward-shaping direction: ``V -> V + phi`` with ``eta -> eta - gamma
+T phi`` leaves every logit unchanged) is pinned only by the prior.
+
+Prior.  Each field (``V`` and each Helmert component of ``eta``) is a Gaussian Markov
+random field over the n_gap x n_relvel grid with precision ``R + ridge I`` (R: the
+first-order random walk over 4-neighbour cells, Rue & Held 2005 Sec. 3.3.2; the ridge
+makes it proper).  Sections share strength by ``X_m = Xbar + tau_X Z_m``, ``Xbar =
+sigma_X Zbar`` (Zbar, Z_m standard GMRF draws), i.e. ``Cov(X_m, X_m') = (sigma_X^2 +
+tau_X^2 [m = m']) (R + ridge I)^-1``; likewise ``k_m = kbar + tau_kappa z_m``, ``kbar =
+sigma_kappa zbar`` with iid normal components.  Scales are half-normal(``scale_prior``).
+
+The reward is derived exactly per draw, ``r_m = u_m(s) + kappa_m(a) + eta_m(s, a)`` with
+``u_m = V_m - logsumexp_a l_m`` (``soft=True``, MaxEnt, the default) or ``V_m - max_a
+l_m`` (``soft=False``).  Then ``r + gamma T V = u + l``, so ``V = logsumexp_a(r + gamma T
+V)`` (soft value iteration's fixed point) and ``pi = softmax(r + gamma T V)``; in the
+max form ``V = max_a(r + gamma T V)``: V is the optimal value of r and ``Q* = u + l``,
+whose softmax with c = 1 is the policy (both checked in tests/test_structured.py).
+
+Coordinates NUTS sees (what measurement changed, and why)
+---------------------------------------------------------
+On thesis-size data (about 470,000 frames, 3 sections, 277 visited (section, state) cells)
+the likelihood pins the visited cells' centred logits to 0.01-0.5 while the prior leaves
+V, the unvisited cells and the shaping direction at the prior's scale: in prior-whitened
+coordinates the posterior is thin and tilted, so a diagonal mass matrix cannot fit it (the
+``scales="sample"`` chart below).  Two exact steps remove that:
+
+1. Marginalisation.  Everything but the likelihood is Gaussian, and the likelihood
+   depends only on ``h_vis`` (the centred logits of the visited cells).  So the
+   posterior factorises exactly as ``p(h_vis | N) p(rest | h_vis)``, where ``p(h_vis |
+   N) ~ exp(temper loglik(h_vis)) N(h_vis; 0, Sigma_h)`` with ``Sigma_h`` the prior's
+   marginal covariance of ``h_vis`` (linear in the six variances), and ``rest = (V_m,
+   h_m at unvisited cells)`` given ``h_vis`` is Gaussian with a covariance that does not
+   depend on ``h_vis``.  NUTS samples ``h_vis`` (1,662 numbers on the benchmark);
+   :func:`build`'s ``derive`` draws the rest exactly from its Gaussian conditional, once
+   per draw (seeded by the draws).
+2. Laplace whitening.  ``h_vis = h* + L^-T z`` with ``h*`` the posterior mode and ``L L^T
+   = temper F(h*) + Sigma_h^-1`` (F the multinomial Fisher information, block-diagonal per
+   cell).  The potential in z is ``1/2 |z|^2`` plus the likelihood's Taylor remainder
+   beyond second order at ``h*``: close to standard normal.  The map is affine (constant
+   Jacobian), so the target is exactly the posterior.
+
+The price is one dense triangular product per gradient (``L^-T z`` and its transpose), not
+a sparse one; per effective draw it is still far cheaper than the sparse chart (below).
+What this gives on thesis-size data, and why the default runs 1,000 draws a chain, is
+measured in docs/inference.md ("The structured model").
+
+Scales.  With the scales sampled, the whitening above would change with every draw (and
+the prior-only directions form Neal's funnel in them; Betancourt & Girolami 2015); the
+default ``scales="fixed"`` sets them by empirical Bayes: the MAP of the log-scales under
+their half-normal prior of the Laplace approximation of ``log p(N | scales)``, with the
+field integrated out (gradient by the envelope theorem, ignoring the third derivative of
+the log-likelihood in ``log|F + Q|``; L-BFGS-B, a loose tolerance: the policy at visited
+cells hardly moves with the scales).  ``scale_values`` sets them by hand (SBC, tests).
+The scales are then constants (``Density.scale_names`` is empty, ``derive`` still
+returns them per draw); ``prepare`` reports them with an approximate sd of each
+log-scale (L-BFGS's inverse-Hessian estimate; indicative only).  A large ``tau_eta``
+against ``sigma_eta`` is the sections differing (the thesis's hypothesis); a large
+``sigma_V`` says only that the prior does not forbid values: V is identified only through
+the shaping direction's prior.
+
+``scales="sample"`` samples everything (non-centred: standard normal GMRF coordinates
+through the eigenbasis of ``R + ridge I``, all cells, ``Xbar`` and the log-scales, 4,342
+numbers on the benchmark) with sparse ``T V`` products; it is the chart the issue
+proposed, kept for comparison and for small problems.  On thesis-size data it does not
+mix, as the argument above predicts (docs/inference.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+from scipy import linalg as sla
+from scipy import optimize
+
+from mergeirl.errors import InputError
+from mergeirl.inference import nuts
+from mergeirl.inference.nuts import Density
+from mergeirl.inference.options import SCALE_MODES, StructuredOptions
+from mergeirl.mdp import MDP
+
+__all__ = ["SCALE_MODES", "SCALE_NAMES", "Density", "StructuredOptions", "build", "fit",
+           "prepare"]
+
+SCALE_NAMES = ("sigma_V", "tau_V", "sigma_eta", "tau_eta", "sigma_kappa", "tau_kappa")
+JITTER = 1e-10  # relative, added to diagonals whose Cholesky would be singular to round-off
+
+
+# ------------------------------------------------------------------------------------------
+# prior building blocks
+
+
+def rw1_structure(n_gap: int, n_relvel: int) -> np.ndarray:
+    """Structure matrix of the first-order random walk on the grid (Rue & Held 2005, Eq 3.30).
+
+    ``R[s, s] = number of 4-neighbours``, ``R[s, t] = -1`` for neighbours; state ``s = g *
+    n_relvel + v``.  ``x^T R x = sum over neighbour pairs (x_s - x_t)^2``.
+    """
+    S = n_gap * n_relvel
+    R = np.zeros((S, S))
+    for g in range(n_gap):
+        for v in range(n_relvel):
+            s = g * n_relvel + v
+            for t in ((s + n_relvel) if g + 1 < n_gap else None, (s + 1) if v + 1 < n_relvel else None):
+                if t is not None:
+                    R[s, s] += 1.0
+                    R[t, t] += 1.0
+                    R[s, t] = R[t, s] = -1.0
+    return R
+
+
+def helmert(n: int) -> np.ndarray:
+    """An orthonormal basis (n x (n-1)) of the vectors that sum to zero (Helmert's)."""
+    H = np.zeros((n, n - 1))
+    for j in range(1, n):
+        H[:j, j - 1] = 1.0 / np.sqrt(j * (j + 1))
+        H[j, j - 1] = -j / np.sqrt(j * (j + 1))
+    return H
+
+
+def pooling(sigma: float, tau: float, M: int) -> np.ndarray:
+    """Between-section covariance of ``X_m = sigma Zbar + tau Z_m``: sigma^2 11^T + tau^2 I."""
+    return sigma**2 * np.ones((M, M)) + tau**2 * np.eye(M)
+
+
+def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: float
+                ) -> dict[str, np.ndarray]:
+    """Unit-scale prior covariances of (V, h) within one section pair.
+
+    With ``Sigma = (R + ridge I)^-1``, ``Sigma_V = P Sigma P`` (P centres over states) and
+    ``G[(s, i), s'] = sum_a H[a, i] T[s, a, s']`` (so ``H^T (T V)(s) = (G V)(s, .)``):
+    ``KV = Sigma_V``, ``KhV = gamma G Sigma_V``, ``KhhV = gamma^2 G Sigma_V G^T`` (V's share
+    of Cov(h)), ``Keta = Sigma (x) I`` and ``Kk = 11^T (x) I`` (eta's and kappa's shares).
+    """
+    S, A, _ = T.shape
+    K = A - 1
+    Sig = np.linalg.inv(rw1_structure(n_gap, n_relvel) + ridge * np.eye(S))
+    Sig = 0.5 * (Sig + Sig.T)
+    P = np.eye(S) - 1.0 / S
+    SigV = P @ Sig @ P
+    H = helmert(A)
+    G = np.einsum("ai,sat->sit", H, T).reshape(S * K, S)
+    KhV = gamma * G @ SigV
+    return {"KV": SigV, "KhV": KhV, "KhhV": gamma * KhV @ G.T,
+            "Keta": np.kron(Sig, np.eye(K)), "Kk": np.kron(np.ones((S, S)), np.eye(K)),
+            "H": H}
+
+
+def joint_covariance(blocks: dict[str, np.ndarray], var: np.ndarray, M: int) -> np.ndarray:
+    """Prior covariance of ``y = (V_1..V_M, h_1..h_M)`` (h_m flattened state-major) for the
+    variances ``var`` = squares of the scales in the order of :data:`SCALE_NAMES`."""
+    s = np.sqrt(np.asarray(var, dtype=np.float64))
+    CV, Ce, Ck = (pooling(s[0], s[1], M), pooling(s[2], s[3], M), pooling(s[4], s[5], M))
+    VV = np.kron(CV, blocks["KV"])
+    hV = np.kron(CV, blocks["KhV"])
+    hh = np.kron(CV, blocks["KhhV"]) + np.kron(Ce, blocks["Keta"]) + np.kron(Ck, blocks["Kk"])
+    return np.block([[VV, hV.T], [hV, hh]])
+
+
+# ------------------------------------------------------------------------------------------
+# likelihood in centred-logit coordinates (numpy; the JAX copy is in build)
+
+
+def loglik_parts(h: np.ndarray, n: np.ndarray, H: np.ndarray
+                 ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Log-likelihood ``sum_c n_c . log softmax(H h_c)``, its gradient in h and the Fisher
+    information ``n_c H^T (diag p - p p^T) H`` per cell (C, K, K); h is (C, K), n is (C, A)."""
+    logits = h @ H.T
+    lse = np.logaddexp.reduce(logits, axis=1, keepdims=True)
+    logp = logits - lse
+    p = np.exp(logp)
+    tot = n.sum(axis=1)
+    ll = float((n * logp).sum())
+    grad = (n - tot[:, None] * p) @ H
+    Hp = p[:, :, None] * H[None]  # (C, A, K)
+    F = tot[:, None, None] * (np.einsum("ak,cal->ckl", H, Hp)
+                              - np.einsum("ck,cl->ckl", Hp.sum(1), Hp.sum(1)))
+    return ll, grad, F
+
+
+def _blockdiag(F: np.ndarray) -> np.ndarray:
+    C, K, _ = F.shape
+    out = np.zeros((C * K, C * K))
+    for c in range(C):
+        out[c * K:(c + 1) * K, c * K:(c + 1) * K] = F[c]
+    return out
+
+
+def _chol(A: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        return np.linalg.cholesky(A + JITTER * np.mean(np.diag(A)) * np.eye(A.shape[0]))
+
+
+def _sqrt_blocks(F: np.ndarray) -> np.ndarray:
+    """Symmetric square roots of the PSD blocks F (C, K, K)."""
+    w, U = np.linalg.eigh(F)
+    return np.einsum("cij,cj,ckj->cik", U, np.sqrt(np.clip(w, 0.0, None)), U)
+
+
+def _sandwich(Fh: np.ndarray, Sig: np.ndarray) -> np.ndarray:
+    """``I + Fh Sig Fh`` for block-diagonal Fh (C, K, K) and dense Sig (CK, CK)."""
+    C, K, _ = Fh.shape
+    S4 = Sig.reshape(C, K, C, K)
+    B = np.einsum("ckl,cldm,dmn->ckdn", Fh, S4, Fh, optimize=True).reshape(C * K, C * K)
+    B[np.diag_indices_from(B)] += 1.0
+    return B
+
+
+def _bd_apply(F: np.ndarray, x: np.ndarray) -> np.ndarray:
+    C, K, _ = F.shape
+    return np.einsum("ckl,cl->ck", F, x.reshape(C, K)).ravel()
+
+
+def posterior_mode(n: np.ndarray, H: np.ndarray, Sig: np.ndarray, temper: float,
+                   a0: np.ndarray | None = None, tol: float = 1e-8, max_iter: int = 100
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mode of ``temper loglik(h) - h^T Sigma^-1 h / 2`` by damped Newton (concave target).
+
+    Works with Sigma, never its inverse: with ``h = Sigma a``, ``Fh = (temper F)^(1/2)``
+    (block-diagonal) and ``B = I + Fh Sigma Fh``, the Newton point is ``a' = b - Fh B^-1 Fh
+    Sigma b`` with ``b = temper (F h + grad loglik)`` (Woodbury on ``(Sigma^-1 + tF)^-1``).
+    The start is ``a0`` (``h = Sigma a0``: a warm start needs no solve).
+    Returns ``(h*, a* = Sigma^-1 h*, chol(B) at h*, Fh at h*)``.
+    """
+    C, A = n.shape
+    K = A - 1
+    a = np.zeros(C * K) if a0 is None else a0.copy()
+    h = Sig @ a
+
+    def f(hh: np.ndarray, aa: np.ndarray) -> float:
+        return temper * loglik_parts(hh.reshape(C, K), n, H)[0] - 0.5 * aa @ hh
+
+    fx = f(h, a)
+    for _ in range(max_iter):
+        _, g, F = loglik_parts(h.reshape(C, K), n, H)
+        Fh = _sqrt_blocks(temper * F)
+        LB = _chol(_sandwich(Fh, Sig))
+        b = temper * (_bd_apply(F, h) + g.ravel())
+        a_new = b - _bd_apply(Fh, sla.cho_solve((LB, True), _bd_apply(Fh, Sig @ b)))
+        h_new = Sig @ a_new
+        dec = (temper * g.ravel() - a) @ (h_new - h)  # Newton decrement^2
+        t = 1.0
+        while True:
+            ht, at = h + t * (h_new - h), a + t * (a_new - a)
+            ft = f(ht, at)
+            if ft >= fx - 1e-12 * abs(fx) or t < 1e-8:
+                break
+            t *= 0.5
+        h, a, fx = ht, at, ft
+        if dec < tol:
+            break
+    _, _, F = loglik_parts(h.reshape(C, K), n, H)
+    Fh = _sqrt_blocks(temper * F)
+    return h, a, _chol(_sandwich(Fh, Sig)), Fh
+
+
+# ------------------------------------------------------------------------------------------
+# empirical Bayes for the scales
+
+
+def _eb_terms(omega: np.ndarray, B: np.ndarray, n: np.ndarray, H: np.ndarray, temper: float,
+              scale_prior: float, a0: np.ndarray | None
+              ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Laplace log marginal posterior of the log-variances ``omega`` and its gradient.
+
+    ``J(omega) = temper loglik(h*) - h*^T Q h*/2 - log|I + Fh Sigma Fh|/2 + sum_j
+    (-s_j^2 / (2 scale_prior^2) + log s_j)`` with ``Sigma = sum_j exp(omega_j) B_j``, ``Q =
+    Sigma^-1``, ``Fh = (temper F*)^(1/2)``, ``s_j = exp(omega_j / 2)`` (half-normal prior and
+    the Jacobian of s -> omega, up to a constant); ``log|I + Fh Sigma Fh| = log|Sigma| +
+    log|tF + Q|`` (Sylvester).  Gradient (envelope theorem at h*, F held fixed):
+    ``dJ/dv_j = (a^T B_j a - <B_j, Fh B^-1 Fh>) / 2`` with ``a = Q h*`` (since ``Q - Q (tF +
+    Q)^-1 Q = Fh B^-1 Fh``).
+    """
+    v = np.exp(omega)
+    Sig = np.tensordot(v, B, axes=1)
+    h, a, LB, Fh = posterior_mode(n, H, Sig, temper, a0, tol=1e-4)
+    C, K = n.shape[0], H.shape[1]
+    ll = loglik_parts(h.reshape(C, K), n, H)[0]
+    s = np.sqrt(v)
+    J = (temper * ll - 0.5 * a @ h - np.log(np.diag(LB)).sum()
+         + float((-(s**2) / (2 * scale_prior**2) + np.log(s)).sum()))
+    Binv = sla.cho_solve((LB, True), np.eye(LB.shape[0]))
+    W = _sandwich(Fh, Binv)  # Fh B^-1 Fh + I: the I is removed below
+    W[np.diag_indices_from(W)] -= 1.0
+    dv = 0.5 * (np.einsum("p,jpq,q->j", a, B, a) - np.tensordot(B, W, axes=([1, 2], [0, 1])))
+    dprior = -v / (2 * scale_prior**2) + 0.5  # d/domega of -s^2/(2 sp^2) + omega/2
+    return J, dv * v + dprior, h, a
+
+
+def empirical_bayes(B: np.ndarray, n: np.ndarray, H: np.ndarray, temper: float,
+                    scale_prior: float, maxiter: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MAP log-variances of :func:`_eb_terms` by L-BFGS-B; returns (scales, approximate sd of
+    each log-scale from L-BFGS's inverse-Hessian estimate, for reporting only, mode h*)."""
+    cache: dict[bytes, tuple[float, np.ndarray, np.ndarray, np.ndarray]] = {}
+    state: dict[str, np.ndarray | None] = {"a": None}
+
+    def fg(omega: np.ndarray) -> tuple[float, np.ndarray]:
+        key = omega.tobytes()
+        if key not in cache:
+            cache[key] = _eb_terms(omega, B, n, H, temper, scale_prior, state["a"])
+            state["a"] = cache[key][3]
+        J, g = cache[key][:2]
+        return -J, -g
+
+    omega0 = np.zeros(B.shape[0])  # every scale at the prior sd 1 (a start, not a result)
+    res = optimize.minimize(fg, omega0, jac=True, method="L-BFGS-B",
+                            bounds=[(2 * np.log(1e-3), 2 * np.log(30.0))] * B.shape[0],
+                            options={"maxiter": maxiter, "gtol": 0.5, "ftol": 1e-6})
+    fg(res.x)
+    h = cache[res.x.tobytes()][2]
+    sd = 0.5 * np.sqrt(np.clip(np.diag(res.hess_inv.todense()), 0.0, None))
+    return np.exp(res.x / 2), sd, h
+
+
+# ------------------------------------------------------------------------------------------
+# the contract
+
+
+def _fail(msg: str) -> None:
+    raise InputError(f"structured model: {msg}")
+
+
+def _check(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if not isinstance(options, StructuredOptions):
+        _fail(f"options must be StructuredOptions, got {type(options).__name__}")
+    if options.scales not in SCALE_MODES:
+        _fail(f"scales must be one of {SCALE_MODES}, got {options.scales!r}")
+    if options.whiten_dtype not in ("float64", "float32"):
+        _fail(f"whiten_dtype must be 'float64' or 'float32', got {options.whiten_dtype!r}")
+    if not (np.isfinite(options.temper) and options.temper > 0):
+        _fail(f"temper must be a positive number, got {options.temper}")
+    if not (np.isfinite(options.ridge) and options.ridge > 0):
+        _fail(f"ridge must be a positive number, got {options.ridge}")
+    if not (np.isfinite(options.scale_prior) and options.scale_prior > 0):
+        _fail(f"scale_prior must be a positive number, got {options.scale_prior}")
+    if options.scale_values is not None:
+        sv = np.asarray(options.scale_values, dtype=np.float64)
+        if sv.shape != (len(SCALE_NAMES),) or not np.all(np.isfinite(sv)) or np.any(sv <= 0):
+            _fail(f"scale_values must be {len(SCALE_NAMES)} positive numbers "
+                  f"({', '.join(SCALE_NAMES)}), got {options.scale_values}")
+    T = np.asarray(mdp.T, dtype=np.float64)
+    if T.ndim != 3 or T.shape[0] != T.shape[2]:
+        _fail(f"the MDP's T must have shape (S, A, S), got {T.shape}")
+    S, A, _ = T.shape
+    ss = mdp.statespace
+    if ss.n_gap * ss.n_relvel != S:
+        _fail(f"the state space's grid {ss.n_gap} x {ss.n_relvel} does not match T's {S} states")
+    if A < 2:
+        _fail(f"need at least 2 actions, T has {A}")
+    if not np.allclose(T.sum(axis=2), 1.0, atol=1e-8) or np.any(T < 0):
+        _fail("the MDP's T must be non-negative with rows summing to 1")
+    if not 0.0 <= float(mdp.gamma) < 1.0:
+        _fail(f"gamma must be in [0, 1), got {mdp.gamma}")
+    N = np.asarray(N, dtype=np.float64)
+    if N.ndim != 3 or N.shape[1:] != (S, A):
+        _fail(f"counts N must have shape (M, {S}, {A}), got {N.shape}")
+    if N.shape[0] < 1:
+        _fail("counts N need at least one section")
+    if not np.all(np.isfinite(N)) or np.any(N < 0):
+        _fail("counts N must be finite and non-negative")
+    if N.sum() == 0:
+        _fail("counts N are all zero: no data to fit")
+    n_traj = np.asarray(n_traj)
+    if n_traj.shape != (N.shape[0],):
+        _fail(f"n_traj must have shape ({N.shape[0]},), got {n_traj.shape}")
+    return N, n_traj, T
+
+
+def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions
+            ) -> dict[str, np.ndarray]:
+    """Validate the inputs, set the scales and the whitening; all arrays, picklable.
+
+    Keys: ``N``, ``T``, ``gamma``, the unit prior blocks (:func:`base_blocks`), the visited
+    cells ``vis_m``, ``vis_s`` and their counts ``n``, the visited index set ``vis`` of y's
+    h part, ``scales`` (and ``scales_sd`` of the log-scales where estimated), ``hstar``,
+    ``M_white`` (``L^-T``), ``g`` (``Q h*``), ``Ftemp`` (tempered Fisher blocks at h*) and
+    ``ll_star`` (the tempered log-likelihood at h*).  With ``scales="sample"`` it returns
+    the GMRF eigenbasis and T's sparse form instead (:func:`_prepare_sampled`).
+    """
+    N, n_traj, T = _check(N, n_traj, mdp, options)
+    M, S, A = N.shape
+    K = A - 1
+    ss = mdp.statespace
+    if options.scales == "sample":
+        return _prepare_sampled(N, n_traj, mdp, options)
+    blocks = base_blocks(T, float(mdp.gamma), ss.n_gap, ss.n_relvel, options.ridge)
+    vis_m, vis_s = np.nonzero(N.sum(axis=2) > 0)
+    n = N[vis_m, vis_s]
+    # indices of the visited cells' h in y's h part, and the six variance patterns over them
+    si = (vis_s[:, None] * K + np.arange(K)).ravel()
+    mi = np.repeat(vis_m, K)
+    same = (mi[:, None] == mi[None, :]).astype(np.float64)
+    parts: list[np.ndarray] = []
+    for key in ("KhhV", "Keta", "Kk"):
+        X = blocks[key][np.ix_(si, si)]
+        parts += [X, X * same]
+    B = np.stack(parts)
+    del parts
+    H = blocks["H"]
+    if options.scale_values is not None:
+        scales = np.asarray(options.scale_values, dtype=np.float64)
+        scales_sd = np.full(scales.size, np.nan)
+        hstar = posterior_mode(n, H, np.tensordot(scales**2, B, axes=1), options.temper)[0]
+    else:
+        scales, scales_sd, hstar = empirical_bayes(B, n, H, options.temper, options.scale_prior,
+                                                   options.eb_maxiter)
+    Sig = np.tensordot(scales**2, B, axes=1)
+    del B
+    Q = sla.cho_solve((_chol(Sig), True), np.eye(si.size))
+    Q = 0.5 * (Q + Q.T)
+    ll, _, F = loglik_parts(hstar.reshape(-1, K), n, H)
+    Ft = options.temper * F
+    L = _chol(_blockdiag(Ft) + Q)
+    M_white = sla.solve_triangular(L, np.eye(si.size), lower=True).T
+    vis = mi * (S * K) + si
+    out = {"N": N, "n_traj": n_traj.astype(np.float64), "T": T, "gamma": np.float64(mdp.gamma),
+           "n_gap": np.int64(ss.n_gap), "n_relvel": np.int64(ss.n_relvel),
+           "vis_m": vis_m, "vis_s": vis_s, "n": n, "vis": vis,
+           "scales": scales, "scales_sd": scales_sd, "hstar": hstar, "M_white": M_white,
+           "g": Q @ hstar, "Ftemp": Ft, "ll_star": np.float64(options.temper * ll),
+           "quad_star": np.float64(0.5 * hstar @ Q @ hstar)}
+    out.update({k: v for k, v in blocks.items()})
+    return out
+
+
+def conditional(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rest indices, W, S) with ``y_rest | h_vis ~ N(W h_vis, S S^T)`` (exact Gaussian
+    conditioning of the prior; the likelihood does not involve y_rest)."""
+    M, S, A = data["N"].shape
+    Syy = joint_covariance(data, data["scales"] ** 2, M)
+    vis_y = M * S + data["vis"]
+    rest = np.setdiff1d(np.arange(Syy.shape[0]), vis_y)
+    Svv = Syy[np.ix_(vis_y, vis_y)]
+    Srv = Syy[np.ix_(rest, vis_y)]
+    Lv = _chol(Svv)
+    W = sla.cho_solve((Lv, True), Srv.T).T
+    Crr = Syy[np.ix_(rest, rest)] - W @ Srv.T
+    w, U = np.linalg.eigh(0.5 * (Crr + Crr.T))
+    return rest, W, U * np.sqrt(np.clip(w, 0.0, None))
+
+
+def policy_and_reward(V: np.ndarray, h: np.ndarray, data: dict[str, np.ndarray], soft: bool
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Logits, policy and reward per draw from V (D, M, S) and h (D, M, S, K).
+
+    ``l = H h + gamma (TV - C TV)`` (the centred part of l is H h; its action-mean is that of
+    gamma TV), ``r = u + l - gamma T V`` with ``u = V - logsumexp l`` (soft) or ``V - max l``.
+    """
+    T, gamma, H = data["T"], float(data["gamma"]), data["H"]
+    TV = np.einsum("sat,dmt->dmsa", T, V)
+    logits = h @ H.T + gamma * TV.mean(axis=-1, keepdims=True)
+    top = logits.max(axis=-1, keepdims=True)
+    lse = top + np.log(np.exp(logits - top).sum(axis=-1, keepdims=True))
+    policy = np.exp(logits - lse)
+    u = V[..., None] - (lse if soft else top)
+    return logits, policy, u + logits - gamma * TV
+
+
+def _prepare_sampled(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions
+                     ) -> dict[str, np.ndarray]:
+    """``scales="sample"``: the eigenbasis of the GMRF precision (for the non-centred
+    whitening ``X = U diag(lambda^-1/2) z``) and T's sparse form; nothing is marginalised."""
+    from mergeirl.solve import as_sparse
+
+    ss = mdp.statespace
+    lam, U = np.linalg.eigh(rw1_structure(ss.n_gap, ss.n_relvel)
+                            + options.ridge * np.eye(N.shape[1]))
+    sp = as_sparse(np.asarray(mdp.T, dtype=np.float64))
+    vis_m, vis_s = np.nonzero(N.sum(axis=2) > 0)
+    return {"N": N, "n_traj": n_traj.astype(np.float64), "T": np.asarray(mdp.T, np.float64),
+            "gamma": np.float64(mdp.gamma), "eig_U": U, "eig_scale": 1.0 / np.sqrt(lam),
+            "nxt": sp.nxt, "prob": sp.prob, "vis_m": vis_m, "vis_s": vis_s,
+            "n": N[vis_m, vis_s], "H": helmert(N.shape[2])}
+
+
+def _build_sampled(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
+    """Every parameter sampled, non-centred (Betancourt & Girolami 2015): standard normal
+    ``zV (M+1, S)``, ``ze (M+1, S, K)``, ``zk (M+1, K)`` (row 0 the shared mean, rows 1..M
+    the sections) and ``log_scale`` (6, half-normal scales with the log-Jacobian)."""
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    M, S, A = data["N"].shape
+    K = A - 1
+    U, es = jnp.asarray(data["eig_U"]), jnp.asarray(data["eig_scale"])
+    nxt, prob = jnp.asarray(data["nxt"]), jnp.asarray(data["prob"])
+    Hj, n = jnp.asarray(data["H"]), jnp.asarray(data["n"])
+    vm, vs = jnp.asarray(data["vis_m"]), jnp.asarray(data["vis_s"])
+    gamma, temper, sp = float(data["gamma"]), float(options.temper), float(options.scale_prior)
+
+    def fields(p: Any) -> tuple[Any, Any]:
+        sc = jnp.exp(p["log_scale"])
+        XV = U @ (es[:, None] * p["zV"].T)  # (S, M+1): GMRF draws, Cov = (R + ridge I)^-1
+        V = (sc[0] * XV[:, :1] + sc[1] * XV[:, 1:]).T
+        V = V - V.mean(axis=1, keepdims=True)
+        Xe = jnp.einsum("st,jtk->jsk", U, es[None, :, None] * p["ze"])
+        e = sc[2] * Xe[:1] + sc[3] * Xe[1:]
+        k = sc[4] * p["zk"][:1] + sc[5] * p["zk"][1:]
+        TV = (prob[None] * V[:, nxt]).sum(-1)  # sparse T V: (M, S, A)
+        return V, k[:, None, :] + e + gamma * TV @ Hj
+
+    def potential(p: Any) -> Any:
+        _, h = fields(p)
+        logits = h[vm, vs] @ Hj.T
+        logp = logits - jax.nn.logsumexp(logits, axis=1, keepdims=True)
+        sc = jnp.exp(p["log_scale"])
+        prior = 0.5 * (jnp.sum(p["zV"] ** 2) + jnp.sum(p["ze"] ** 2) + jnp.sum(p["zk"] ** 2))
+        return (-temper * jnp.sum(n * logp) + prior
+                + jnp.sum(sc**2 / (2 * sp**2) - p["log_scale"]))
+
+    def init(rng: np.random.Generator) -> dict[str, np.ndarray]:
+        return {"zV": 0.5 * rng.standard_normal((M + 1, S)),
+                "ze": 0.5 * rng.standard_normal((M + 1, S, K)),
+                "zk": 0.5 * rng.standard_normal((M + 1, K)),
+                "log_scale": np.log(0.5) + 0.3 * rng.standard_normal(len(SCALE_NAMES))}
+
+    batched = jax.jit(jax.vmap(fields))
+
+    def derive(draws: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        V, h = (np.asarray(x) for x in batched({k: jnp.asarray(v) for k, v in draws.items()}))
+        _, policy, reward = policy_and_reward(V, h, data, options.soft)
+        ll = np.einsum("msa,dmsa->dm", data["N"], np.log(np.clip(policy, 1e-300, None)))
+        out = {"policy": policy, "reward": reward, "value": V, "loglik": ll.sum(1),
+               "loglik_section": ll}
+        sc = np.exp(np.asarray(draws["log_scale"]))
+        out.update({nm: sc[:, j] for j, nm in enumerate(SCALE_NAMES)})
+        return out
+
+    return Density(potential=potential, init=init, derive=derive, scale_names=SCALE_NAMES)
+
+
+def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
+    """The density NUTS samples (in Laplace-whitened coordinates ``z``), a seeded start, and
+    ``derive``, which maps draws of z to policies, rewards, values and the log-likelihood."""
+    import jax
+    import jax.numpy as jnp
+
+    if options.scales == "sample":
+        return _build_sampled(data, options)
+    jax.config.update("jax_enable_x64", True)
+    M, S, A = data["N"].shape
+    K = A - 1
+    n = jnp.asarray(data["n"])
+    Hj = jnp.asarray(data["H"])
+    wdt = jnp.float32 if options.whiten_dtype == "float32" else jnp.float64
+    Mw = jnp.asarray(data["M_white"], dtype=wdt)
+    hstar = jnp.asarray(data["hstar"])
+    g = jnp.asarray(data["g"])
+    Ft = jnp.asarray(data["Ftemp"])
+    temper = float(options.temper)
+    C = int(data["n"].shape[0])
+    const = float(data["quad_star"])
+
+    def potential(params: Any) -> Any:
+        """-(temper loglik(h) + log N(h; 0, Sigma_h)) + const, h = h* + L^-T z.
+
+        ``h^T Q h / 2 = h*^T Q h*/2 + g^T d + (|z|^2 - d^T (tF) d) / 2`` with ``d = L^-T z``,
+        because ``d^T (tF + Q) d = |z|^2``.
+        """
+        z = params["z"]
+        d = (Mw @ z.astype(wdt)).astype(jnp.float64)
+        hc = (hstar + d).reshape(C, K)
+        logits = hc @ Hj.T
+        logp = logits - jax.nn.logsumexp(logits, axis=1, keepdims=True)
+        dc = d.reshape(C, K)
+        quad = const + g @ d + 0.5 * (z @ z - jnp.einsum("ck,ckl,cl->", dc, Ft, dc))
+        return -temper * jnp.sum(n * logp) + quad
+
+    def init(rng: np.random.Generator) -> dict[str, np.ndarray]:
+        # the whitened posterior is close to N(0, I): start from a draw of it
+        return {"z": rng.standard_normal(C * K)}
+
+    cond: dict[str, Any] = {}
+
+    def derive(draws: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        z = np.asarray(draws["z"], dtype=np.float64)
+        z = z.reshape(-1, C * K)
+        D = z.shape[0]
+        if not cond:  # once per density; data may carry it (it depends only on the visits)
+            cond["rest"], cond["W"], cond["S"] = (
+                (data["cond_rest"], data["cond_W"], data["cond_S"]) if "cond_W" in data
+                else conditional(data))
+        Mnp = data["M_white"].astype(options.whiten_dtype).astype(np.float64)
+        hv = data["hstar"] + (z.astype(options.whiten_dtype) @ Mnp.T)
+        # the seed of the conditional draws is a function of the draws themselves, so derive
+        # is deterministic and every chain gets its own stream
+        seed = np.frombuffer(hashlib.sha256(z.tobytes()).digest(), dtype=np.uint32)
+        rng = np.random.default_rng([options.derive_seed, *seed.tolist()])
+        eps = rng.standard_normal((D, cond["S"].shape[1]))
+        y = np.empty((D, M * S + M * S * K))
+        y[:, M * S + data["vis"]] = hv
+        y[:, cond["rest"]] = hv @ cond["W"].T + eps @ cond["S"].T
+        # V's prior lives on the mean-zero plane; remove the round-off the conditioning leaves
+        # off it (a constant in V changes no logit: H^T kills it and T's rows sum to 1)
+        V = y[:, :M * S].reshape(D, M, S)
+        V = V - V.mean(axis=-1, keepdims=True)
+        h = y[:, M * S:].reshape(D, M, S, K)
+        _, policy, reward = policy_and_reward(V, h, data, options.soft)
+        logpol = np.log(np.clip(policy, 1e-300, None))
+        loglik_obs = np.einsum("msa,dmsa->dm", data["N"], logpol)
+        out = {"policy": policy, "reward": reward, "value": V, "loglik": loglik_obs.sum(1),
+               "loglik_section": loglik_obs}
+        for name, val in zip(SCALE_NAMES, data["scales"], strict=True):
+            out[name] = np.full(D, float(val))
+        return out
+
+    return Density(potential=potential, init=init, derive=derive, scale_names=())
+
+
+# ------------------------------------------------------------------------------------------
+# the fit: the shared NUTS driver over this model
+
+
+def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions | None = None,
+        *, seed: int = 0, workers: int | None = None, scheduler: str | None = None,
+        progress: bool = True, **overrides: Any) -> Any:
+    """Sample the structured model's posterior with NUTS (:mod:`mergeirl.inference.nuts`);
+    ``options`` (default :class:`StructuredOptions`) with ``overrides`` (its field names).
+
+    Returns a :class:`~mergeirl.inference.result.SamplerResult` whose ``diagnostics`` judge
+    every policy entry of every visited state (rank-normalised R-hat, bulk and tail ESS,
+    divergences, E-BFMI) and whose summary reports the scales (empirical-Bayes values and
+    the approximate sd of their logarithms, or their posterior when sampled).
+    """
+    from mergeirl.inference.result import sampler_result
+
+    opts = StructuredOptions.make(overrides, base=options or StructuredOptions())
+    data, draws = nuts.run_model(prepare, build, N, n_traj, mdp, opts, seed=seed,
+                                 workers=workers, scheduler=scheduler, progress=progress)
+    scales = np.asarray(data["scales"], dtype=np.float64)
+    sd = np.asarray(data.get("scales_sd", np.full(scales.size, np.nan)), dtype=np.float64)
+    extra = {"scales": {
+        "how": "empirical Bayes (fixed)" if opts.scales == "fixed" and opts.scale_values is None
+        else "given" if opts.scales == "fixed" else "sampled (start)",
+        "values": dict(zip(SCALE_NAMES, scales.tolist(), strict=True)),
+        "log_sd": {k: (float(v) if np.isfinite(v) else None)
+                   for k, v in zip(SCALE_NAMES, sd.tolist(), strict=True)}}}
+    settings = {"model": "structured", "seed": int(seed), **opts.to_dict()}
+    return sampler_result("structured", draws, np.asarray(N, dtype=np.float64),
+                          settings=settings, extra=extra)

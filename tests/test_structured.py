@@ -1,0 +1,355 @@
+"""Tests of the structured reward model (mergeirl.inference.structured, issue 14)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mergeirl.errors import InputError
+from mergeirl.inference import structured as st
+from mergeirl.mdp import MDP
+from mergeirl.solve import solve_exact
+from mergeirl.statespace import StateSpace
+
+jax = pytest.importorskip("jax")
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_platform_name", "cpu")
+
+SCALES = (1.0, 0.5, 0.8, 0.4, 0.6, 0.3)  # sigma_V, tau_V, sigma_eta, tau_eta, sigma_kappa, tau_kappa
+
+
+def tiny_mdp(seed: int = 0, gamma: float = 0.9) -> MDP:
+    """3 x 3 grid (9 states), 3 actions, about 3 next states per (s, a)."""
+    ss = StateSpace(gap_edges=np.array([10.0, 20.0]), relvel_edges=np.array([-5.0, 5.0]),
+                    accel_edges=np.array([-1.0, 1.0]))
+    rng = np.random.default_rng(seed)
+    S, A = ss.n_states, ss.n_actions
+    T = np.zeros((S, A, S))
+    for s in range(S):
+        for a in range(A):
+            nxt = rng.choice(S, size=3, replace=False)
+            T[s, a, nxt] = rng.dirichlet(np.ones(3))
+    return MDP(T=T, statespace=ss, gamma=gamma)
+
+
+def tiny_counts(mdp: MDP, M: int = 2, seed: int = 1, per_state: int = 30,
+                unvisited: tuple[int, ...] = (4,)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    S, A = mdp.n_states, mdp.n_actions
+    N = rng.multinomial(per_state, np.ones(A) / A, size=(M, S)).astype(np.float64)
+    N[0, list(unvisited)] = 0.0  # a state unseen in section 0 (the prior must carry it)
+    return N
+
+
+def options(**kw) -> st.StructuredOptions:
+    kw.setdefault("whiten_dtype", "float64")  # exact identities; float32 has its own test
+    return st.StructuredOptions(scale_values=SCALES, **kw)
+
+
+# ------------------------------------------------------------------------------------------
+# an independent construction of the prior of the visited cells' centred logits
+
+
+def _grid_precision(n_gap: int, n_relvel: int, ridge: float) -> np.ndarray:
+    """RW1 precision from the grid coordinates (neighbours: city-block distance 1)."""
+    g, v = np.divmod(np.arange(n_gap * n_relvel), n_relvel)
+    adj = (np.abs(g[:, None] - g[None]) + np.abs(v[:, None] - v[None])) == 1
+    return np.diag(adj.sum(1)) - adj + ridge * np.eye(g.size)
+
+
+def _h_map(mdp: MDP, M: int, ridge: float) -> np.ndarray:
+    """The linear map from standard normals (Vbar, V_m, ebar, e_m, kbar, k_m) to all
+    sections' centred logits h_m(s, i), written out from the model's definition."""
+    T, gamma = mdp.T, mdp.gamma
+    S, A, _ = T.shape
+    K = A - 1
+    H = st.helmert(A)
+    Lc = np.linalg.cholesky(np.linalg.inv(_grid_precision(mdp.statespace.n_gap,
+                                                          mdp.statespace.n_relvel, ridge)))
+    P = np.eye(S) - 1.0 / S
+    sV, tV, se, te, sk, tk = SCALES
+    n_in = (1 + M) * S + (1 + M) * S * K + (1 + M) * K
+    cols = []
+    for j in range(n_in):
+        x = np.zeros(n_in)
+        x[j] = 1.0
+        Vb, Vm = x[:S], x[S:(1 + M) * S].reshape(M, S)
+        o = (1 + M) * S
+        eb = x[o:o + S * K].reshape(S, K)
+        em = x[o + S * K:o + (1 + M) * S * K].reshape(M, S, K)
+        o += (1 + M) * S * K
+        kb, km = x[o:o + K], x[o + K:].reshape(M, K)
+        h = []
+        for m in range(M):
+            V = P @ (sV * Lc @ Vb + tV * Lc @ Vm[m])
+            e = se * Lc @ eb + te * Lc @ em[m]
+            k = sk * kb + tk * km[m]
+            TV = np.einsum("sat,t->sa", T, V)
+            h.append(k[None] + e + gamma * TV @ H)
+        cols.append(np.stack(h).ravel())
+    return np.stack(cols, axis=1)
+
+
+def _numpy_log_density(h_vis: np.ndarray, Sig: np.ndarray, N: np.ndarray, data) -> float:
+    """log-likelihood + log N(h_vis; 0, Sig) in plain numpy."""
+    H = st.helmert(N.shape[2])
+    logits = h_vis.reshape(-1, H.shape[1]) @ H.T
+    logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
+    ll = float((N[data["vis_m"], data["vis_s"]] * logp).sum())
+    _, logdet = np.linalg.slogdet(2 * np.pi * Sig)
+    return ll - 0.5 * h_vis @ np.linalg.solve(Sig, h_vis) - 0.5 * logdet
+
+
+def test_helmert_basis_is_orthonormal_and_centred():
+    for A in (2, 3, 7):
+        H = st.helmert(A)
+        np.testing.assert_allclose(H.T @ H, np.eye(A - 1), atol=1e-12)
+        np.testing.assert_allclose(H.sum(0), 0.0, atol=1e-12)
+
+
+def test_potential_is_minus_log_posterior_up_to_a_constant():
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp)
+    opt = options()
+    data = st.prepare(N, np.ones(2), mdp, opt)
+    dens = st.build(data, opt)
+    A_map = _h_map(mdp, 2, opt.ridge)
+    Sig = (A_map @ A_map.T)[np.ix_(data["vis"], data["vis"])]
+    rng = np.random.default_rng(5)
+    vals = []
+    for _ in range(4):
+        z = rng.standard_normal(data["hstar"].size)
+        h = data["hstar"] + data["M_white"] @ z
+        vals.append(float(dens.potential({"z": jax.numpy.asarray(z)}))
+                    + _numpy_log_density(h, Sig, N, data))
+    # potential = -log density + c, the same c (log|L^-T| and the normaliser) for every z
+    np.testing.assert_allclose(vals, vals[0], atol=1e-7)
+
+
+def test_float32_whitening_changes_the_potential_only_by_round_off():
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp, per_state=3000)
+    data = st.prepare(N, np.ones(2), mdp, options())
+    d64 = st.build(data, options())
+    d32 = st.build(data, options(whiten_dtype="float32"))
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        z = {"z": jax.numpy.asarray(rng.standard_normal(data["hstar"].size))}
+        u64, u32 = float(d64.potential(z)), float(d32.potential(z))
+        assert abs(u64 - u32) < 1e-3 and abs(u64 - u32) < 1e-7 * abs(u64) + 1e-4
+
+
+def test_tempering_scales_the_likelihood():
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp)
+    d1 = st.prepare(N, np.ones(2), mdp, options(temper=0.5))
+    d2 = st.prepare(N / 2, np.ones(2), mdp, options(temper=1.0))
+    np.testing.assert_allclose(d1["hstar"], d2["hstar"], atol=1e-8)
+    np.testing.assert_allclose(d1["M_white"], d2["M_white"], atol=1e-8)
+
+
+@pytest.mark.parametrize("scales", ["fixed", "sample"])
+def test_gradient_matches_finite_differences(scales):
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp)
+    opt = options(scales=scales)
+    data = st.prepare(N, np.ones(2), mdp, opt)
+    dens = st.build(data, opt)
+    p0 = dens.init(np.random.default_rng(2))
+    keys = sorted(p0)
+    shapes = [np.shape(p0[k]) for k in keys]
+    cuts = np.cumsum([int(np.prod(s)) for s in shapes])[:-1]
+
+    def unflat(x):
+        return {k: x_.reshape(sh) for k, x_, sh in zip(keys, jax.numpy.split(x, cuts), shapes,
+                                                       strict=True)}
+
+    f = jax.jit(lambda x: dens.potential(unflat(x)))
+    g = jax.jit(jax.grad(lambda x: dens.potential(unflat(x))))
+    z = np.concatenate([np.ravel(p0[k]) for k in keys])
+    grad = np.asarray(g(jax.numpy.asarray(z)))
+    eps = 1e-5
+    fd = np.empty_like(z)
+    for j in range(z.size):
+        e = np.zeros_like(z)
+        e[j] = eps
+        fd[j] = (float(f(z + e)) - float(f(z - e))) / (2 * eps)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
+
+
+def _draws(dens, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+    starts = [dens.init(rng) for _ in range(n)]
+    return {k: np.stack([s[k] for s in starts]) for k in starts[0]}
+
+
+@pytest.mark.parametrize("soft, scales", [(True, "fixed"), (False, "fixed"), (True, "sample"),
+                                          (False, "sample")])
+def test_forward_solve_of_derived_reward_gives_back_values_and_policy(soft, scales):
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp)
+    opt = options(soft=soft, scales=scales)
+    data = st.prepare(N, np.ones(2), mdp, opt)
+    dens = st.build(data, opt)
+    draws = _draws(dens, np.random.default_rng(7), 3)
+    out = dens.derive(draws)
+    T, gamma = mdp.T, mdp.gamma
+    for d in range(3):
+        for m in range(2):
+            r, V, pol = out["reward"][d, m], out["value"][d, m], out["policy"][d, m]
+            if soft:  # soft value iteration V <- logsumexp_a(r + gamma T V), from V = 0
+                W = np.zeros(mdp.n_states)
+                for _ in range(2000):
+                    q = r + gamma * np.einsum("sat,t->sa", T, W)
+                    W = np.log(np.exp(q - q.max(1, keepdims=True)).sum(1)) + q.max(1)
+                q = r + gamma * np.einsum("sat,t->sa", T, W)
+                np.testing.assert_allclose(W, V, atol=1e-9)
+                np.testing.assert_allclose(np.exp(q - W[:, None]), pol, atol=1e-9)
+            else:  # the Bellman optimality equation: V* = V, and softmax(1 * Q*) = policy
+                Vs, Q, _ = solve_exact(T, r, gamma)
+                np.testing.assert_allclose(Vs, V, atol=1e-9)
+                e = np.exp(Q - Q.max(1, keepdims=True))
+                np.testing.assert_allclose(e / e.sum(1, keepdims=True), pol, atol=1e-9)
+    # the values are centred, the policy at visited cells is softmax(H h_vis)
+    np.testing.assert_allclose(out["value"].sum(-1), 0.0, atol=1e-9)
+    if scales == "fixed":
+        H = data["H"]
+        hv = (data["hstar"] + draws["z"] @ data["M_white"].T).reshape(3, -1, H.shape[1]) @ H.T
+        pv = np.exp(hv) / np.exp(hv).sum(-1, keepdims=True)
+        np.testing.assert_allclose(out["policy"][:, data["vis_m"], data["vis_s"]], pv,
+                                   atol=1e-12)
+    np.testing.assert_allclose(out["loglik"],
+                               np.einsum("msa,dmsa->d", N, np.log(out["policy"])), rtol=1e-12)
+
+
+def test_derive_is_deterministic_in_the_draws():
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp)
+    opt = options()
+    data = st.prepare(N, np.ones(2), mdp, opt)
+    dens = st.build(data, opt)
+    z = np.random.default_rng(8).standard_normal((2, data["hstar"].size))
+    a, b = dens.derive({"z": z}), dens.derive({"z": z})
+    np.testing.assert_array_equal(a["reward"], b["reward"])
+    assert dens.scale_names == ()
+    np.testing.assert_allclose(a["tau_eta"], SCALES[3])
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(N=np.ones((2, 8, 3))), r"counts N must have shape \(M, 9, 3\)"),
+    (dict(N=-np.ones((2, 9, 3))), "non-negative"),
+    (dict(N=np.zeros((2, 9, 3))), "all zero"),
+    (dict(n_traj=np.ones(3)), r"n_traj must have shape \(2,\)"),
+    (dict(options="soft"), "options must be StructuredOptions"),
+])
+def test_prepare_rejects_bad_input_with_one_line(bad, match):
+    mdp = tiny_mdp()
+    args = {"N": tiny_counts(mdp), "n_traj": np.ones(2), "mdp": mdp, "options": options()}
+    args.update(bad)
+    with pytest.raises(InputError, match=match) as e:
+        st.prepare(**args)
+    assert "\n" not in str(e.value) and str(e.value).startswith("structured model: ")
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(scales="bogus"), "scales: must be one of fixed, sample"),
+    (dict(scale_values=(1.0, 2.0)), "scale_values: must be 6 positive numbers"),
+    (dict(temper=0.0), "temper: must be greater than 0"),
+    (dict(whiten_dtype="float16"), "whiten_dtype: must be one of"),
+])
+def test_bad_options_are_refused_with_one_line_naming_the_option(bad, match):
+    with pytest.raises(InputError, match=match) as e:
+        st.StructuredOptions(**bad)
+    assert "\n" not in str(e.value)
+    # through the Python API's keyword overrides, named as the config key
+    mdp = tiny_mdp()
+    with pytest.raises(InputError, match="infer.structured." + match):
+        st.fit(tiny_counts(mdp), np.ones(2), mdp, **bad)
+
+
+def test_prepare_rejects_a_grid_that_does_not_match_T():
+    mdp = tiny_mdp()
+    T = mdp.T[:8, :, :8] / mdp.T[:8, :, :8].sum(-1, keepdims=True).clip(1e-12)
+    T[T.sum(-1) == 0] = 1.0 / 8
+    bad = MDP(T=T, statespace=mdp.statespace, gamma=mdp.gamma)
+    with pytest.raises(InputError, match="grid 3 x 3 does not match"):
+        st.prepare(np.ones((1, 8, 3)), np.ones(1), bad, options())
+
+
+def _nuts(dens, seed: int, warmup: int, draws: int) -> np.ndarray:
+    from numpyro.infer import MCMC, NUTS
+
+    mc = MCMC(NUTS(potential_fn=dens.potential, dense_mass=False, max_tree_depth=6),
+              num_warmup=warmup, num_samples=draws, num_chains=1, progress_bar=False)
+    mc.run(jax.random.PRNGKey(seed), init_params=dens.init(np.random.default_rng(seed)))
+    return np.asarray(mc.get_samples()["z"])
+
+
+def _prior_draw(data, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(V, h) of every section from the model's prior at the fixed scales."""
+    M, S, A = data["N"].shape
+    Syy = st.joint_covariance(data, np.asarray(data["scales"]) ** 2, M)
+    w, U = np.linalg.eigh(Syy)
+    y = U @ (np.sqrt(np.clip(w, 0, None)) * rng.standard_normal(w.size))
+    return y[:M * S].reshape(M, S), y[M * S:].reshape(M, S, A - 1)
+
+
+def test_nuts_recovers_a_known_policy():
+    mdp = tiny_mdp()
+    rng = np.random.default_rng(11)
+    data0 = st.prepare(tiny_counts(mdp), np.ones(2), mdp, options())
+    V, h = _prior_draw(data0, rng)
+    _, pol, _ = st.policy_and_reward(V[None], h[None], data0, True)
+    pol = pol[0]
+    N = np.stack([[rng.multinomial(3000, pol[m, s]) for s in range(9)] for m in range(2)])
+    N = N.astype(np.float64)
+    N[0, 4] = 0.0
+    opt = options()
+    data = st.prepare(N, np.ones(2), mdp, opt)
+    dens = st.build(data, opt)
+    out = dens.derive({"z": _nuts(dens, 0, 200, 300)})
+    pm = out["policy"].mean(0)
+    vis = N.sum(-1) > 0
+    assert np.max(np.abs(pm - pol)[vis]) < 0.03
+    # the unvisited state is predicted from its neighbours and the other section: the truth
+    # lies within the posterior's spread there
+    sd = out["policy"][:, 0, 4].std(0)
+    assert np.all(np.abs(pm[0, 4] - pol[0, 4]) < 4 * sd + 1e-3)
+
+
+@pytest.mark.slow
+def test_simulation_based_calibration_on_a_tiny_mdp():
+    """SBC (Talts et al. 2018): prior draw -> data -> fit; ranks of the truth among thinned
+    posterior draws are uniform for the log-likelihood, values and policy entries (visited
+    and unvisited cells), chi-square over 5 bins, Bonferroni over the quantities tested."""
+    from scipy import stats
+
+    mdp = tiny_mdp(seed=3)
+    rng = np.random.default_rng(2024)
+    visits = np.full((2, 9), 25)
+    visits[0, 4] = 0
+    visits[1, :3] = 2
+    opt = options()
+    base = st.prepare(np.ones((2, 9, 3)), np.ones(2), mdp, opt)
+    reps, L = 40, 19
+    ranks = []
+    for r in range(reps):
+        V, h = _prior_draw(base, rng)
+        _, pol, _ = st.policy_and_reward(V[None], h[None], base, True)
+        pol = pol[0]
+        N = np.stack([[rng.multinomial(visits[m, s], pol[m, s]) for s in range(9)]
+                      for m in range(2)]).astype(np.float64)
+        data = st.prepare(N, np.ones(2), mdp, opt)
+        dens = st.build(data, opt)
+        z = _nuts(dens, r, 150, 190)[::10]
+        out = dens.derive({"z": z})
+        true_ll = float((N * np.log(pol)).sum())
+        q_true = [true_ll, pol[0, 4, 0], pol[0, 0, 1], pol[1, 1, 2], pol[1, 8, 0], pol[0, 6, 2],
+                  V[0, 2], V[1, 7]]
+        q_post = [out["loglik"], out["policy"][:, 0, 4, 0], out["policy"][:, 0, 0, 1],
+                  out["policy"][:, 1, 1, 2], out["policy"][:, 1, 8, 0],
+                  out["policy"][:, 0, 6, 2], out["value"][:, 0, 2], out["value"][:, 1, 7]]
+        ranks.append([int((np.asarray(p) < t).sum()) for t, p in zip(q_true, q_post, strict=True)])
+    ranks = np.asarray(ranks)
+    p = [stats.chisquare(np.bincount(ranks[:, j] * 5 // (L + 1), minlength=5)).pvalue
+         for j in range(ranks.shape[1])]
+    assert min(p) > 0.001 / len(p), p
