@@ -46,6 +46,12 @@ def options(**kw) -> st.StructuredOptions:
     return st.StructuredOptions(scale_values=SCALES, **kw)
 
 
+def density(N: np.ndarray, mdp: MDP, opt: st.StructuredOptions) -> tuple[dict, st.Density]:
+    """``prepare`` and ``build`` of the counts (two sections, one trajectory each)."""
+    data = st.prepare(N, np.ones(2), mdp, opt)
+    return data, st.build(data, opt)
+
+
 # ------------------------------------------------------------------------------------------
 # an independent construction of the prior of the visited cells' centred logits
 
@@ -111,8 +117,7 @@ def test_potential_is_minus_log_posterior_up_to_a_constant():
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
     opt = options()
-    data = st.prepare(N, np.ones(2), mdp, opt)
-    dens = st.build(data, opt)
+    data, dens = density(N, mdp, opt)
     A_map = _h_map(mdp, 2, opt.ridge)
     Sig = (A_map @ A_map.T)[np.ix_(data["vis"], data["vis"])]
     rng = np.random.default_rng(5)
@@ -153,8 +158,7 @@ def test_gradient_matches_finite_differences(scales):
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
     opt = options(scales=scales)
-    data = st.prepare(N, np.ones(2), mdp, opt)
-    dens = st.build(data, opt)
+    data, dens = density(N, mdp, opt)
     p0 = dens.init(np.random.default_rng(2))
     keys = sorted(p0)
     shapes = [np.shape(p0[k]) for k in keys]
@@ -188,8 +192,7 @@ def test_forward_solve_of_derived_reward_gives_back_values_and_policy(soft, scal
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
     opt = options(soft=soft, scales=scales)
-    data = st.prepare(N, np.ones(2), mdp, opt)
-    dens = st.build(data, opt)
+    data, dens = density(N, mdp, opt)
     draws = _draws(dens, np.random.default_rng(7), 3)
     out = dens.derive(draws)
     T, gamma = mdp.T, mdp.gamma
@@ -225,8 +228,7 @@ def test_derive_is_deterministic_in_the_draws():
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
     opt = options()
-    data = st.prepare(N, np.ones(2), mdp, opt)
-    dens = st.build(data, opt)
+    data, dens = density(N, mdp, opt)
     z = np.random.default_rng(8).standard_normal((2, data["hstar"].size))
     a, b = dens.derive({"z": z}), dens.derive({"z": z})
     np.testing.assert_array_equal(a["reward"], b["reward"])
@@ -304,8 +306,7 @@ def test_nuts_recovers_a_known_policy():
     N = N.astype(np.float64)
     N[0, 4] = 0.0
     opt = options()
-    data = st.prepare(N, np.ones(2), mdp, opt)
-    dens = st.build(data, opt)
+    data, dens = density(N, mdp, opt)
     out = dens.derive({"z": _nuts(dens, 0, 200, 300)})
     pm = out["policy"].mean(0)
     vis = N.sum(-1) > 0
@@ -338,8 +339,7 @@ def test_simulation_based_calibration_on_a_tiny_mdp():
         pol = pol[0]
         N = np.stack([[rng.multinomial(visits[m, s], pol[m, s]) for s in range(9)]
                       for m in range(2)]).astype(np.float64)
-        data = st.prepare(N, np.ones(2), mdp, opt)
-        dens = st.build(data, opt)
+        data, dens = density(N, mdp, opt)
         z = _nuts(dens, r, 150, 190)[::10]
         out = dens.derive({"z": z})
         true_ll = float((N * np.log(pol)).sum())

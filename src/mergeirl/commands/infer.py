@@ -19,9 +19,10 @@ HELP = "infer each task's reward and policy; write posterior.npz and summary.jso
 
 
 def _records() -> dict[str, Any]:
-    from mergeirl.inference.options import LWOptions, MCMCOptions, StructuredOptions
+    """The option record of each (model, method) table, from :class:`InferOptions` itself."""
+    from mergeirl.inference.options import InferOptions
 
-    return {"lw": LWOptions, "mcmc": MCMCOptions, "structured": StructuredOptions}
+    return dict(InferOptions.nested())
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

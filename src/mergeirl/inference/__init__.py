@@ -164,6 +164,8 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
         extra["model_comparison"] = mc
     from mergeirl.inference.netcdf import VehicleCounts
 
-    vehicles = VehicleCounts.of(traj, bounds, mdp.n_states, mdp.n_actions)
+    # each vehicle's counts feed posterior.nc's log-likelihood, which only samplers write
+    vehicles = (VehicleCounts.of(traj, bounds, mdp.n_states, mdp.n_actions)
+                if getattr(result, "draws", None) is not None else None)
     return write_posterior(run, result, bounds=bounds, N=N, n_traj=n_traj, extra=extra,
                            vehicles=vehicles)

@@ -172,31 +172,33 @@ def _chains_first(draws: np.ndarray) -> np.ndarray:
     return x.reshape(x.shape[0], x.shape[1], -1)
 
 
-def rank_rhat(draws: np.ndarray) -> np.ndarray:
-    """Rank-normalised split R-hat (Vehtari et al. 2021, Eq. 14, the larger of the bulk and
-    the folded version) of each quantity of ``draws`` (chains, draws, ...) -> (K,).  A
-    quantity that never moves in any chain gets 1 if the chains agree on it, inf if not."""
+def _per_quantity(name: str, draws: np.ndarray, **kwargs: Any
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ArviZ's array function ``name`` over each quantity of ``draws`` (chains, draws, ...):
+    ``(values (K,), flat (K,): the quantity never moves, the (chains, draws, K) draws)``."""
     from arviz_stats.base import array_stats
 
     x = _chains_first(draws)
     with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.asarray(array_stats.rhat(np.moveaxis(x, 2, 0), chain_axis=-2, draw_axis=-1))
-    flat = np.ptp(x.reshape(-1, x.shape[2]), axis=0) == 0
-    r = np.where(np.isfinite(r), r, np.inf)
-    return np.where(flat, 1.0, r)
+        v = np.asarray(getattr(array_stats, name)(np.moveaxis(x, 2, 0), chain_axis=-2,
+                                                  draw_axis=-1, **kwargs))
+    return v, np.ptp(x.reshape(-1, x.shape[2]), axis=0) == 0, x
+
+
+def rank_rhat(draws: np.ndarray) -> np.ndarray:
+    """Rank-normalised split R-hat (Vehtari et al. 2021, Eq. 14, the larger of the bulk and
+    the folded version) of each quantity of ``draws`` (chains, draws, ...) -> (K,).  A
+    quantity that never moves in any chain gets 1 if the chains agree on it, inf if not."""
+    r, flat, _ = _per_quantity("rhat", draws)
+    return np.where(flat, 1.0, np.where(np.isfinite(r), r, np.inf))
 
 
 def ess(draws: np.ndarray, method: str = "bulk") -> np.ndarray:
     """Bulk or tail effective sample size (Vehtari et al. 2021, Sec. 4.3) of each quantity of
     ``draws`` (chains, draws, ...) -> (K,); a constant quantity gets the number of draws."""
-    from arviz_stats.base import array_stats
-
-    x = _chains_first(draws)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        # the tail ESS is the smaller of the 5% and 95% quantiles' (Vehtari et al. 2021)
-        e = np.asarray(array_stats.ess(np.moveaxis(x, 2, 0), chain_axis=-2, draw_axis=-1,
-                                       method=method, prob=0.05 if method == "tail" else None))
-    flat = np.ptp(x.reshape(-1, x.shape[2]), axis=0) == 0
+    # the tail ESS is the smaller of the 5% and 95% quantiles' (Vehtari et al. 2021)
+    e, flat, x = _per_quantity("ess", draws, method=method,
+                               prob=0.05 if method == "tail" else None)
     return np.where(flat, float(x.shape[0] * x.shape[1]), np.where(np.isfinite(e), e, 0.0))
 
 
@@ -227,15 +229,15 @@ def nuts_convergence(policy: np.ndarray, scales: dict[str, np.ndarray],
     alle = [e for s in per_scale.values() for e in (*s["ess_bulk"], *s["ess_tail"])]
     out["scale_rhat_max"] = float(max(allr)) if allr else None
     out["scale_ess_min"] = float(min(alle)) if alle else None
-    div = int(np.asarray(stats["diverging"]).sum())
+    per_chain = sampler_stats(stats, max_tree_depth)
+    div = int(sum(per_chain["divergences"]))
     out["divergences"] = div
     out["divergence_share"] = div / float(n_chains * n_draws)
-    eb = ebfmi(np.asarray(stats["energy"])) if "energy" in stats else np.array([np.nan])
+    eb = np.asarray(per_chain.get("ebfmi", [np.nan]), dtype=np.float64)
     out["ebfmi"] = eb.tolist()
     out["ebfmi_min"] = float(np.nanmin(eb)) if np.isfinite(eb).any() else None
-    steps = np.asarray(stats["num_steps"])
     out["max_tree_depth"] = int(max_tree_depth)
-    out["tree_depth_saturation"] = np.mean(steps >= 2 ** max_tree_depth - 1, axis=1).tolist()
+    out["tree_depth_saturation"] = per_chain["tree_depth_saturation"]
     checks = [out["policy_rhat_max"] <= RHAT_STRICT, out["policy_ess_min"] >= ESS_STRICT,
               out["policy_ess_tail_min"] >= ESS_STRICT,
               out["divergence_share"] <= DIVERGENCE_SHARE_OK,

@@ -73,10 +73,6 @@ class Draws:
     seconds: float
     scale_names: tuple[str, ...] = field(default=())
 
-    @property
-    def chains(self) -> int:
-        return int(self.settings.chains)
-
     def chain_means(self, name: str) -> np.ndarray:
         """Per-chain posterior means of ``values[name]`` (chains, ...)."""
         v = self.values[name]

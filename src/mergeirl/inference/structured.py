@@ -344,23 +344,9 @@ def _fail(msg: str) -> None:
 
 def _check(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # the record validated its own values when it was made (mergeirl.options)
     if not isinstance(options, StructuredOptions):
         _fail(f"options must be StructuredOptions, got {type(options).__name__}")
-    if options.scales not in SCALE_MODES:
-        _fail(f"scales must be one of {SCALE_MODES}, got {options.scales!r}")
-    if options.whiten_dtype not in ("float64", "float32"):
-        _fail(f"whiten_dtype must be 'float64' or 'float32', got {options.whiten_dtype!r}")
-    if not (np.isfinite(options.temper) and options.temper > 0):
-        _fail(f"temper must be a positive number, got {options.temper}")
-    if not (np.isfinite(options.ridge) and options.ridge > 0):
-        _fail(f"ridge must be a positive number, got {options.ridge}")
-    if not (np.isfinite(options.scale_prior) and options.scale_prior > 0):
-        _fail(f"scale_prior must be a positive number, got {options.scale_prior}")
-    if options.scale_values is not None:
-        sv = np.asarray(options.scale_values, dtype=np.float64)
-        if sv.shape != (len(SCALE_NAMES),) or not np.all(np.isfinite(sv)) or np.any(sv <= 0):
-            _fail(f"scale_values must be {len(SCALE_NAMES)} positive numbers "
-                  f"({', '.join(SCALE_NAMES)}), got {options.scale_values}")
     T = np.asarray(mdp.T, dtype=np.float64)
     if T.ndim != 3 or T.shape[0] != T.shape[2]:
         _fail(f"the MDP's T must have shape (S, A, S), got {T.shape}")
