@@ -13,6 +13,7 @@ from mergeirl import evaluate as ev
 from mergeirl.cli import main as cli_main
 from mergeirl.errors import InputError
 from mergeirl.io import write_json
+from mergeirl.sections import hellinger
 from mergeirl.tasks import task_counts
 
 
@@ -76,7 +77,7 @@ def test_policy_error_matches_sections_by_position():
     e_pooled = ev.policy_error(pooled, [[0, 1200]], true, tb, traj)
     e_unif = ev.policy_error(np.full((1, 154, 7), 1 / 7), [[0, 1200]], true, tb, traj)
     assert 0.0 < e_pooled < e_unif <= 1.0
-    h = ev.hellinger(np.array([1.0, 0.0]), np.array([0.0, 1.0]))
+    h = hellinger(np.array([1.0, 0.0]), np.array([0.0, 1.0]))
     assert h == pytest.approx(1.0)
 
 
@@ -109,7 +110,8 @@ def test_evaluate_run_refits_on_training_vehicles_only(tmp_path, make_synthetic_
     write_json(truth_file, {"bounds": made["truth"]["bounds"], "policies": made["truth"]["policies"]})
     rec = _Recorder()
     monkeypatch.setattr(ev, "_default_fitter", rec)
-    out = ev.evaluate_run(tmp_path, truth=truth_file, fraction=0.25, seed=3, progress=False, warmup=7)
+    out = ev.evaluate_run(tmp_path, truth=truth_file, fraction=0.25, seed=3, progress=False, warmup=7,
+                          models="none")
 
     traj = made["traj"]
     train, test = ev.heldout_split(traj, 0.25, 3)
@@ -148,12 +150,14 @@ def test_evaluate_run_finds_sections_on_training_vehicles_only(tmp_path, make_sy
     from mergeirl.sections import find_bounds, sections_run
 
     made = make_synthetic_run(tmp_path, n_vehicles=60, frames=150)
-    sections_run(tmp_path)  # split-merge, the thesis's method
+    # split-merge, the thesis's method, with the fixed-cut test (the scan null is too strict for
+    # these few vehicles to cut at all)
+    sections_run(tmp_path, test_null="fixed", test_level=0.05)
     config = json.loads((tmp_path / "sections.json").read_text())["config"]
     run_bounds = json.loads((tmp_path / "sections.json").read_text())["bounds"]
     rec = _Recorder()
     monkeypatch.setattr(ev, "_default_fitter", rec)
-    out = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False)
+    out = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False, models="none")
     train, test = ev.heldout_split(made["traj"], 0.25, 3)
     expected = find_bounds(train, 154, 7, config)
     assert out["bounds_from"] == "training vehicles" and out["bounds_all_vehicles"] == run_bounds
@@ -167,12 +171,13 @@ def test_evaluate_run_finds_sections_on_training_vehicles_only(tmp_path, make_sy
     held = traj["vehicle"].isin(test["vehicle"].unique()).to_numpy()
     traj.loc[held, "action"] = np.where(traj.loc[held, "y"] < 600, 0, 6)
     write_parquet(tmp_path / "trajectories.parquet", traj)
-    leaked = sections_run(tmp_path)["bounds"]
+    leaked = sections_run(tmp_path, test_null="fixed", test_level=0.05)["bounds"]
     assert any(abs(lo - 600) <= 25 for lo, _ in leaked[1:]) and leaked != out["bounds"]
-    again = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False)
+    again = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False, models="none")
     assert again["bounds"] == out["bounds"] and again["bounds_all_vehicles"] == leaked
 
-    kept = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False, keep_sections=True)
+    kept = ev.evaluate_run(tmp_path, fraction=0.25, seed=3, progress=False, keep_sections=True,
+                          models="none")
     assert kept["bounds"] == leaked and kept["bounds_from"].startswith("all vehicles")
 
 

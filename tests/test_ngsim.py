@@ -357,3 +357,296 @@ def test_bad_gzip(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path.write_bytes(b"this is not gzip data\n")
     err = run_cli(capsys, tmp_path, path)
     assert str(path) in err
+
+
+# ----------------------------------------------------------------------------------------
+# the formats people have
+# ----------------------------------------------------------------------------------------
+def with_thousands(line: str, fields: list[int]) -> str:
+    """A csv line with the given fields written as the NGSIM portal's export does:
+    quoted, with thousands separators ("6,042,061.690")."""
+    values = line.split(",")
+    for i in fields:
+        values[i] = f'"{float(values[i]):,.3f}"'
+    return ",".join(values)
+
+
+def test_thousands_separators_in_quoted_fields(tmp_path: Path) -> None:
+    df = frames_table()
+    big = [CSV_HEADER.index(h) for h in ("Global_Time", "Global_X", "Global_Y", "Local_Y")]
+    lines = [with_thousands(ln, big) for ln in csv_lines(df)]
+    assert '"6,042,' in lines[0]
+    got, _ = ngsim.read_frames([write_text(tmp_path / "c.csv", [",".join(CSV_HEADER), *lines])])
+    assert_same(got, df)
+    # and in a headerless comma-separated native file
+    native = [with_thousands(",".join(ln.split()), [3, 6, 7]) for ln in native_lines(df)]
+    got, stats = ngsim.read_frames([write_text(tmp_path / "n.txt", native)])
+    assert stats.formats == ("native",)
+    assert_same(got, df)
+
+
+def test_misplaced_thousands_separator_is_not_a_number(tmp_path: Path) -> None:
+    lines = csv_lines(frames_table())
+    values = lines[1].split(",")
+    values[CSV_HEADER.index("Global_X")] = '"60,42,061.690"'
+    lines[1] = ",".join(values)
+    with pytest.raises(InputError, match=r"line 3, column Global_X .*'60,42,061.690' is not a number"):
+        ngsim.read_frames([write_text(tmp_path / "c.csv", [",".join(CSV_HEADER), *lines])])
+
+
+def test_headerless_comma_separated_native(tmp_path: Path) -> None:
+    df = frames_table()
+    path = write_text(tmp_path / "t.csv", [",".join(ln.split()) for ln in native_lines(df)])
+    got, stats = ngsim.read_frames([path])
+    assert stats.formats == ("native",)
+    assert_same(got, df)
+    lines = [",".join(ln.split()) for ln in native_lines(df)]
+    lines[4] += ",0"
+    with pytest.raises(InputError, match=r"line 5: expected 18 comma-separated columns, found 19"):
+        ngsim.read_frames([write_text(tmp_path / "u.csv", lines)])
+
+
+def test_csv_bom_crlf_quoted_lower_case(tmp_path: Path) -> None:
+    df = frames_table()
+    header = ",".join(f'"{h.lower()}"' for h in CSV_HEADER)
+    lines = [",".join(f'"{v}"' for v in ln.split(",")) for ln in csv_lines(df)]
+    path = tmp_path / "c.csv"
+    path.write_bytes(b"\xef\xbb\xbf" + ("\r\n".join([header, *lines]) + "\r\n").encode())
+    got, stats = ngsim.read_frames([path])
+    assert stats.formats == ("csv",) and stats.location == "i-80"
+    assert_same(got, df)
+
+
+@pytest.mark.parametrize("codec", ["gzip", "bz2", "xz"])
+def test_compression_told_by_content_not_name(tmp_path: Path, codec: str) -> None:
+    import bz2
+    import lzma
+
+    df = frames_table()
+    data = ("\n".join(native_lines(df)) + "\n").encode()
+    packed = {"gzip": gzip.compress, "bz2": bz2.compress, "xz": lzma.compress}[codec](data)
+    path = tmp_path / "trajectories.txt"  # no .gz / .bz2 / .xz suffix
+    path.write_bytes(packed)
+    got, _ = ngsim.read_frames([path])
+    assert_same(got, df)
+
+
+def test_truncated_gzip_is_refused(tmp_path: Path) -> None:
+    data = gzip.compress(("\n".join(native_lines(frames_table(n_vehicles=20))) + "\n").encode())
+    path = tmp_path / "t.txt.gz"
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=r"t\.txt\.gz: cannot read \(.*end-of-stream"):
+        ngsim.read_frames([path])
+
+
+@pytest.mark.parametrize("case, found", [
+    ("semicolon", r"line 1: fields separated by semicolons \(';', 25 fields\)"),
+    ("semicolon-native", r"line 1: fields separated by semicolons \(';', 18 fields\)"),
+    ("utf16", r"encoded as UTF-16 \(byte-order mark FFFE\)"),
+    ("utf16-no-bom", r"line 1: holds NUL bytes: UTF-16 text without a byte-order mark"),
+    ("zip", r"a zip archive \(or an \.xlsx workbook\), not text"),
+    ("latin1", r"line 1: not UTF-8 text \(byte 0xE9 at position 2\)"),
+    ("other-header", r"line 1: a header line without a Vehicle_ID column \(found 'id', 'frame'"),
+])
+def test_refusals_say_what_was_found(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                     case: str, found: str) -> None:
+    import zipfile
+
+    df = frames_table()
+    text = "\n".join([",".join(CSV_HEADER), *csv_lines(df)]) + "\n"
+    path = tmp_path / "in.csv"
+    if case == "semicolon":
+        path.write_text(text.replace(",", ";"))
+    elif case == "semicolon-native":  # a European spreadsheet's export: decimal commas
+        path.write_text("\n".join(";".join(ln.split()).replace(".", ",")
+                                  for ln in native_lines(df)) + "\n")
+    elif case == "utf16":
+        path.write_bytes(text.encode("utf-16"))
+    elif case == "utf16-no-bom":
+        path.write_bytes(text.encode("utf-16-le"))
+    elif case == "zip":
+        with zipfile.ZipFile(path, "w") as z:
+            z.writestr("trajectories.csv", text)
+    elif case == "latin1":
+        path.write_bytes("Vé,Vehicle_ID\n1,2\n".encode("latin-1"))
+    else:
+        path.write_text("id,frame,time\n1,2,3\n")
+    with pytest.raises(InputError, match=found):
+        ngsim.read_frames([path])
+    err = run_cli(capsys, tmp_path, path)
+    assert str(path) in err and "expected 18 columns, found 1" not in err
+
+
+# ----------------------------------------------------------------------------------------
+# nothing lost without a word: periods, duplicates, the same input twice
+# ----------------------------------------------------------------------------------------
+def three_periods(hours: float = 1.0) -> list[pd.DataFrame]:
+    """Three recording periods reusing vehicle ids 1..3 and frames 10..14."""
+    return [frames_table(seed=k, t0=1113433136100 + int(k * hours * 3_600_000)) for k in range(3)]
+
+
+def assert_periods(got: pd.DataFrame, stats: ngsim.ReadStats, periods: list[pd.DataFrame]
+                   ) -> None:
+    """Each source of ``got`` is one of ``periods`` (ids less the source's offset)."""
+    stride = stats.id_stride
+    assert stride and len(got) == sum(len(p) for p in periods)
+    source = got["vehicle"].to_numpy() // stride
+    for k, part in got.groupby(source):
+        part = part.sort_values(["vehicle", "frame"]).reset_index(drop=True)
+        for c in ("vehicle", "preceding", "following"):
+            part[c] = np.where(part[c] != 0, part[c] - k * stride, 0)
+        assert any(len(p) == len(part) and np.allclose(
+            p.drop(columns="global_time").to_numpy(float),
+            part.drop(columns="global_time").to_numpy(float)) for p in periods), k
+
+
+def test_rounded_times_periods_told_apart_by_file_order(tmp_path: Path) -> None:
+    periods = three_periods()
+    allp = pd.concat(periods, ignore_index=True)
+    allp["global_time"] = [float(f"{t:.5E}") for t in allp["global_time"]]  # a spreadsheet's
+    path = write_text(tmp_path / "c.csv", [",".join(CSV_HEADER), *csv_lines(allp)])
+    got, stats = ngsim.read_frames([path])
+    assert stats.periods == (3,) and stats.periods_by == ("file_order",)
+    assert stats.duplicates_dropped == 0
+    assert_periods(got, stats, periods)
+
+
+def test_absent_time_periods_told_apart_by_file_order(tmp_path: Path) -> None:
+    periods = three_periods()
+    header = [h for h in CSV_HEADER if h != "Global_Time"]
+    lines = csv_lines(pd.concat(periods, ignore_index=True), header=header)
+    path = write_text(tmp_path / "c.csv", [",".join(header), *lines])
+    cols = [c for c in ngsim.COLUMNS if c != "global_time"]
+    got, stats = ngsim.read_frames([path], columns=cols)
+    assert stats.periods == (3,) and stats.periods_by == ("file_order",)
+    assert_periods(got.assign(global_time=0.0), stats,
+                   [p.assign(global_time=0.0) for p in periods])
+
+
+@pytest.mark.parametrize("time", ["rounded", "absent"])
+def test_periods_nothing_tells_apart_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                 time: str) -> None:
+    allp = pd.concat(three_periods(), ignore_index=True).sample(frac=1.0, random_state=3)
+    allp["global_time"] = [float(f"{t:.5E}") for t in allp["global_time"]]
+    header = CSV_HEADER if time == "rounded" else [h for h in CSV_HEADER if h != "Global_Time"]
+    path = write_text(tmp_path / "c.csv", [",".join(header), *csv_lines(allp, header=header)])
+    lost = r"15 of 45 rows \(33\.3%\)" if time == "rounded" else r"30 of 45 rows \(66\.7%\)"
+    with pytest.raises(InputError, match=rf"c\.csv: {lost} repeat a \(vehicle, "
+                                          r"frame\) pair with other values; likely cause: several "
+                                          r"recording periods"):
+        ngsim.read_frames([path], columns=["local_y", "vel", "lane"])
+    err = run_cli(capsys, tmp_path, path)
+    assert ("Global_Time rounded" if time == "rounded" else "no Global_Time column") in err
+
+
+def test_glitched_times_make_no_period(tmp_path: Path) -> None:
+    one = frames_table(n_vehicles=4, n_frames=8)
+    one.loc[[3, 17], "global_time"] += 5e8  # two rows ~6 days off
+    got, stats = ngsim.read_frames([write_text(tmp_path / "a.csv", [",".join(CSV_HEADER),
+                                                                    *csv_lines(one)])])
+    assert stats.periods == (1,) and stats.id_stride == 0
+    assert_same(got, one)
+    periods = three_periods()
+    allp = pd.concat(periods, ignore_index=True)
+    allp.loc[7, "global_time"] -= 7e8
+    got, stats = ngsim.read_frames([write_text(tmp_path / "b.csv", [",".join(CSV_HEADER),
+                                                                    *csv_lines(allp)])])
+    assert stats.periods == (3,) and stats.periods_by == ("global_time",)
+    assert stats.duplicates_dropped == 0
+    assert_periods(got, stats, periods)  # the glitched row joined its vehicle's period
+
+
+def test_native_files_joined_into_one_are_told_apart(tmp_path: Path) -> None:
+    periods = three_periods()
+    path = write_text(tmp_path / "all.txt", native_lines(pd.concat(periods, ignore_index=True)))
+    got, stats = ngsim.read_frames([path])
+    assert stats.periods == (3,) and stats.periods_by == ("global_time",)
+    assert_periods(got, stats, periods)
+
+
+def test_same_input_twice_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a = ngsim.write_native(tmp_path / "a.txt", frames_table())
+    b = ngsim.write_native(tmp_path / "b.txt.gz", frames_table())  # the same rows, compressed
+    with pytest.raises(InputError, match=r"a\.txt: the same 15 rows as .*a\.txt; the same input "
+                                         r"given twice"):
+        ngsim.read_frames([a, a])
+    err = run_cli(capsys, tmp_path, a, b)
+    assert f"{b}: the same 15 rows as {a}" in err
+
+
+def test_differing_duplicates_above_the_share_are_refused(tmp_path: Path) -> None:
+    df = frames_table(n_vehicles=4, n_frames=10)
+    changed = df.iloc[:12].assign(vel=99.0)  # 12 > DIFFERING_MIN rows repeat with other values
+    path = ngsim.write_native(tmp_path / "t.txt", pd.concat([df, changed], ignore_index=True))
+    with pytest.raises(InputError, match=r"t\.txt: 12 of 52 rows \(23\.1%\) repeat a .*cause: "
+                                         r"rows of other recordings .*Global_Time puts them in one"):
+        ngsim.read_frames([path])
+    few = ngsim.write_native(tmp_path / "u.txt", pd.concat([df, changed.iloc[:10]]))
+    got, stats = ngsim.read_frames([few])
+    assert stats.dropped["differing_duplicates"] == 10
+    assert_same(got, df)
+
+
+def test_every_dropped_row_is_counted(tmp_path: Path) -> None:
+    i80, us101 = frames_table(seed=1), frames_table(n_vehicles=2, seed=2)
+    dup = pd.concat([i80, i80.iloc[[0, 4]], i80.iloc[[6]].assign(acc=-3.0)], ignore_index=True)
+    lines = [",".join(CSV_HEADER), *csv_lines(dup), *csv_lines(us101, "us-101")]
+    got, stats = ngsim.read_frames([write_text(tmp_path / "c.csv", lines)])
+    assert stats.dropped == {"exact_duplicates": 2, "differing_duplicates": 1,
+                             "other_location": len(us101)}
+    assert stats.rows_scanned - sum(stats.dropped.values()) == len(got) == len(i80)
+    assert stats.to_dict()["dropped"] == stats.dropped
+
+
+def test_own_leader_is_no_leader(tmp_path: Path) -> None:
+    df = frames_table()
+    df.loc[df["vehicle"] == 2, "preceding"] = 2  # vehicle 2 names itself
+    got, stats = ngsim.read_frames([ngsim.write_native(tmp_path / "t.txt", df)])
+    assert stats.own_leader == 5
+    assert (got.loc[got["vehicle"] == 2, "preceding"] == 0).all()
+    assert_same(got.drop(columns="preceding"), df.drop(columns="preceding"))
+
+
+def test_ids_out_of_range_are_refused(tmp_path: Path) -> None:
+    lines = native_lines(frames_table())
+    fields = lines[2].split()
+    fields[14] = "123456789012"  # Preceding
+    lines[2] = " ".join(fields)
+    with pytest.raises(InputError, match=r"column Preceding: 123456789012 \(in row 3 of those "
+                                         r"read\) is not an id"):
+        ngsim.read_frames([write_text(tmp_path / "t.txt", lines)])
+
+
+def test_extract_records_and_prints_what_was_dropped(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    df = frames_table(n_vehicles=4, n_frames=8)
+    df.loc[df["vehicle"] == 3, "preceding"] = 3
+    path = ngsim.write_native(tmp_path / "t.txt", pd.concat([df, df.iloc[[1]]]))
+    code = main(["extract", str(path), "--run", str(tmp_path / "run"), "--samples", "5",
+                 "--no-progress", "--location", "us-101"])
+    out = capsys.readouterr().out
+    assert code == 0
+    s = json.loads((tmp_path / "run" / "extract.json").read_text())
+    assert s["rows_dropped"] == {"exact_duplicates": 1, "differing_duplicates": 0,
+                                 "other_location": 0}
+    assert s["own_leader_rows"] == 8 and s["dropped"]["no_leader"] == 8 + 8  # vehicle 1 leads
+    assert s["config"]["location"] is None  # --location did not apply to a native file
+    assert s["periods_by"] == ["none"]  # one period: nothing needed telling apart
+    assert "rows dropped: exact duplicates" in out and "not applied" in out
+    line = next(ln for ln in out.splitlines() if "naming themselves" in ln)
+    assert line.split()[-1] == "8"
+
+
+def test_missing_times_and_a_plain_file_named_gz(tmp_path: Path) -> None:
+    df = frames_table()
+    lines = csv_lines(df)
+    idx = CSV_HEADER.index("Global_Time")
+    lines = [",".join("NA" if i == idx else v for i, v in enumerate(ln.split(","))) for ln in lines]
+    got, stats = ngsim.read_frames([write_text(tmp_path / "c.csv", [",".join(CSV_HEADER), *lines])])
+    assert stats.periods == (1,) and np.isnan(got["global_time"]).all()
+    assert_same(got.drop(columns="global_time"), df.drop(columns="global_time"))
+    path = tmp_path / "t.txt.gz"  # not gzip data after all: read as the text it is
+    path.write_text("\n".join(native_lines(df)) + "\n")
+    assert_same(ngsim.read_frames([path])[0], df)

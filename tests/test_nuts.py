@@ -123,9 +123,11 @@ def test_resolve_routes_options_to_the_method_and_names_strays():
     assert opts.method == "lw" and opts.lw.samples == 123 and opts.seed == 4
     assert opts.mcmc == MCMCOptions()
     with pytest.raises(InputError, match="infer.mcmc.samples"):
-        resolve(method="mcmc", samples=10)
+        resolve(model="thesis", method="mcmc", samples=10)
+    with pytest.raises(InputError, match="infer.structured.samples"):
+        resolve(method="mcmc", samples=10)  # the default model's record
     with pytest.raises(InputError, match="infer.mcmc.draws"):
-        resolve(draws=2)
+        resolve(model="thesis", draws=2)
     with pytest.raises(InputError, match="infer.model"):
         resolve(model="nonsense")
     # the record's defaults are the TOML defaults
@@ -249,8 +251,9 @@ def test_structured_bad_input_is_one_line_and_writes_nothing(run_dir, tmp_path, 
 def test_only_the_thesis_nuts_runs_the_model_comparison():
     from mergeirl.inference import compare_options
 
-    assert compare_options(resolve()) is not None
-    cheap = compare_options(resolve(chains=3, draws=50))
+    assert compare_options(resolve(model="thesis")) is not None
+    assert compare_options(resolve()) is None  # the structured model compares at its mode
+    cheap = compare_options(resolve(model="thesis", chains=3, draws=50))
     assert cheap.mcmc.chains == 1 and cheap.mcmc.draws == 30 and not cheap.mcmc.compare
     assert compare_options(resolve(method="lw")) is None
     assert compare_options(resolve(compare=False)) is None

@@ -63,9 +63,10 @@ def test_defaults_match_the_stage_functions():
             assert key in fields, f"{fn.__name__} has no option {key}"
             assert key not in params, f"{fn.__name__}({key}=...) repeats a default"
             assert getattr(RECORDS[table](), key) == value, f"{table}.{key}"
-    for method in ("lw", "mcmc"):
+    # the default model is the structured one; lw fits only the thesis's model, so selects it
+    for method, model, table in (("lw", "thesis", "lw"), ("mcmc", "structured", "structured")):
         opts = infer_options(cfg, method)[1]
-        assert opts == {"model": "thesis", "seed": 0, **getattr(InferOptions(), method).to_dict()}
+        assert opts == {"model": model, "seed": 0, **getattr(InferOptions(), table).to_dict()}
 
 
 def test_file_and_overrides(tmp_path):
@@ -169,7 +170,8 @@ def test_demo_then_run_from_files_to_findings(tmp_path, capsys):
 
     from mergeirl.pipeline import demo
 
-    cfg = load_config(None, {"infer.lw.samples": 400})
+    # the comparison's IRL fits are tested in test_generalise; here the cheap baselines
+    cfg = load_config(None, {"infer.lw.samples": 400, "evaluate.models": "bc,bc_pooled,uniform"})
     report = demo(tmp_path / "demo", seed=3, method="lw", n_vehicles=60, config=cfg, progress=False)
     run = tmp_path / "demo"
     assert report == run / "report.html" and report.exists()
@@ -186,7 +188,8 @@ def test_demo_then_run_from_files_to_findings(tmp_path, capsys):
 
     cfg_file = tmp_path / "my.toml"
     cfg_file.write_text('[infer]\nmethod = "lw"\nseed = 3\n[infer.lw]\nsamples = 300\n'
-                        "[extract]\nseed = 3\n[sections]\nseed = 3\n[report]\ndpi = 40\n")
+                        "[extract]\nseed = 3\n[sections]\nseed = 3\n[report]\ndpi = 40\n"
+                        '[evaluate]\nmodels = "none"\n')
     again = tmp_path / "again"
     capsys.readouterr()  # what demo() printed
     assert cli_main(["run", str(run / "data" / "trajectories-sim.txt"), "--run", str(again),

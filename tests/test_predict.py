@@ -49,8 +49,9 @@ def test_bounds_are_half_open(tmp_path):
     assert pr.predict(440.0, 10, 0).section == 1
     assert pr.predict(439.999, 10, 0).section == 0
     assert pr.predict(0.0, 10, 0).section == 0
+    assert pr.predict(1200.0, 10, 0).section == 2  # the road's top end is on the road
     with pytest.raises(InputError, match="outside the road"):
-        pr.predict(1200.0, 10, 0)
+        pr.predict(1200.001, 10, 0)
     with pytest.raises(InputError, match="outside the road"):
         pr.predict(-1.0, 10, 0)
     with pytest.raises(InputError, match="finite"):
@@ -118,3 +119,39 @@ def test_predict_command_bad_arguments(tmp_path, capsys, argv):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "error" in err
+
+
+def test_intervals_from_posterior_draws_and_how_often_the_state_was_seen(tmp_path, capsys):
+    ss = thesis()
+    rng = np.random.default_rng(5)
+    pol = _policy(ss)
+    draws = rng.dirichlet(np.ones(ss.n_actions), size=(2, 50, 3, ss.n_states)).astype(np.float32)
+    counts = np.zeros((3, ss.n_states, ss.n_actions))
+    counts[1, 39] = [0, 1, 2, 3, 4, 0, 0]  # 10 frames: rarely seen
+    counts[1, 40, 3] = 500
+    io.save_npz(tmp_path / "posterior.npz", policy=pol, policy_mean=pol, bounds=BOUNDS,
+                policy_draws=draws, counts=counts)
+    io.write_json(tmp_path / "mdp.json", {"statespace": ss.to_dict(), "gamma": 0.99})
+    pred = Predictor.from_run(tmp_path)
+    p = pred.predict(500.0, 30.0, -10.0)  # section 1, state 39
+    d = draws[:, :, 1, 39].reshape(-1, ss.n_actions).astype(np.float64)
+    iv = p.intervals
+    assert np.allclose(iv["action_probs"], np.quantile(d, [0.05, 0.95], axis=0).T)
+    assert np.allclose(iv["p_brake"], np.quantile(d[:, :3].sum(1), [0.05, 0.95]))
+    centres = ss.action_center(np.arange(ss.n_actions))
+    assert np.allclose(iv["expected_accel"], np.quantile(d @ centres, [0.05, 0.95]))
+    assert p.visits == 10 and p.seen == "rarely"
+    assert pred.predict(500.0, 30.0, -20.0).seen == "often"  # state 40
+    assert pred.predict(100.0, 30.0, -10.0).seen == "never"
+    assert cli_main(["predict", str(tmp_path), "--y", "500", "--gap", "30", "--relvel", "-10",
+                     "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["seen"] == "rarely" and out["visits"] == 10 and out["interval"] == 0.9
+    lo, hi = out["intervals"]["p_brake"]
+    assert 0 <= lo < hi <= 1
+    assert cli_main(["predict", str(tmp_path), "--y", "100", "--gap", "30", "--relvel", "-10"]) == 0
+    text = capsys.readouterr().out
+    assert "never seen" in text and "90% interval" in text
+    # a posterior without draws answers without intervals
+    _run(tmp_path)
+    assert predict(tmp_path, 500.0, 30.0, -10.0).intervals == {}

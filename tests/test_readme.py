@@ -100,7 +100,7 @@ def _stage_functions() -> dict[tuple[str, str], object]:
 
 
 PLACEHOLDERS = {"DIR": "{tmp}/out", "N": "0", "RUN": "{run}", "INPUT...": "{tmp}/input.txt",
-                "FT": "100.0", "FTPS": "0.0"}
+                "FT": "100.0", "FTPS": "0.0", "sumo": "sumo"}  # sumo: the --engine value
 
 
 def argv_of(command: str, tmp: Path, run: Path) -> list[list[str]]:

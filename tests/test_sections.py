@@ -21,14 +21,17 @@ from mergeirl.sections import (
     adjust,
     atom_counts,
     atoms_to_ft,
+    change_view,
     check_tiling,
     cluster_spreads,
     find_bounds,
     fold_counts,
+    fold_scores,
     hellinger,
     loglik,
     merge_indistinct,
     neighbour_test,
+    one_se_k,
     random_folds,
     road_profile,
     section_distance,
@@ -307,7 +310,15 @@ def test_segment_is_the_exhaustive_optimum_on_a_short_road(criterion):
         v = heldout_np(folds, cl, 0.5) if criterion == "heldout" else bic_np(counts, cl)
         assert v == pytest.approx(seg.scores[k], rel=1e-9, abs=1e-7)
         assert seg.loglik[k] == pytest.approx(loglik(counts, cl))
-    assert seg.k == max(seg.scores, key=lambda k: seg.scores[k])
+        if criterion == "heldout":  # the folds' scores add up to the DP's score
+            assert sum(seg.fold_scores[k]) == pytest.approx(seg.scores[k], rel=1e-9)
+            assert np.allclose(fold_scores(folds, cl, alpha=0.5), seg.fold_scores[k])
+    assert seg.best_k == max(seg.scores, key=lambda k: seg.scores[k])
+    best = segment(counts, max_sections=4, criterion=criterion, folds=folds, alpha=0.5,
+                   road=(0.0, 25.0), rule="best")
+    assert best.k == seg.best_k and best.scores == seg.scores
+    if criterion == "bic":  # no folds, no standard errors: the best K
+        assert seg.k == seg.best_k and seg.rule == "best" and seg.se == {}
 
 
 @pytest.mark.parametrize("bounds", [(0.0, 440.0, 840.0, 1200.0), (0.0, 300.0, 700.0, 1200.0)])
@@ -459,7 +470,7 @@ def test_sections_run_writes_sections_json(tmp_path, method):
         assert "rule" in data["config"]["adjust"] and data["scores"]["rounds"]
         assert len(data["scores"]["spread"]) == len(data["bounds"])
         test = data["config"]["adjust"]["test"]
-        assert (test["level"], test["n_draws"], test["seed"]) == (0.05, 200, 0)
+        assert (test["level"], test["n_draws"], test["seed"], test["null"]) == (0.01, 200, 0, "scan")
         assert len(data["scores"]["p_next"]) == len(data["bounds"]) - 1
         assert all(p <= 0.05 for p in data["scores"]["p_next"])
         before = {b[0] for b in data["scores"]["bounds_before_test"]}
@@ -468,7 +479,7 @@ def test_sections_run_writes_sections_json(tmp_path, method):
 
 
 @pytest.mark.parametrize("method,options", [
-    ("splitmerge", {"epsilon": 0.25, "delta": 0.3, "min_length_ft": 80.0}),
+    ("splitmerge", {"epsilon": 0.25, "delta": 0.3, "min_length_ft": 80.0, "n_draws": 49}),
     ("segment", {"max_sections": 5, "alpha": 1.0, "segment_min_length_ft": 50.0, "seed": 4}),
 ])
 def test_find_bounds_repeats_a_recorded_run(tmp_path, method, options):
@@ -495,7 +506,8 @@ def test_find_bounds_repeats_a_recorded_run(tmp_path, method, options):
         raw = split_merge(counts, epsilon=0.25, delta=0.3)
         short = adjust(raw, counts, min_length_ft=80.0)
         tested, _ = merge_indistinct(short, part["y"], part["state"], part["action"],
-                                     part["vehicle"], ss.n_states, ss.n_actions, seed=0)
+                                     part["vehicle"], ss.n_states, ss.n_actions, seed=0,
+                                     n_draws=49, min_length_ft=80.0)
         assert np.array_equal(sub, np.asarray(atoms_to_ft(tested)))
     with pytest.raises(InputError, match="unknown method"):
         find_bounds(df, ss.n_states, ss.n_actions, {"method": "kmeans"})
@@ -503,7 +515,7 @@ def test_find_bounds_repeats_a_recorded_run(tmp_path, method, options):
 
 def test_command_prints_the_table_and_the_path(tmp_path, capsys):
     run = make_run(tmp_path, synth(10, n_vehicles=300))
-    assert cli.main(["sections", str(run), "--quiet"]) == 0
+    assert cli.main(["sections", str(run), "--draws", "49", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "Table 3.1" in out and "Table 3.2" in out and out.strip().endswith(SECTIONS_JSON)
     assert cli.main(["sections", str(run), "--method", "segment", "--quiet"]) == 0
@@ -576,7 +588,7 @@ def test_segment_on_simulated_data(simulated, bounds):
     for seed in SIM_SEEDS:
         c, folds = simulated(bounds, seed=seed)
         for criterion in ("heldout", "bic"):
-            seg = segment(c, criterion=criterion, folds=folds)
+            seg = segment(c, criterion=criterion, folds=folds, min_atoms=20)
             assert seg.k == 3, (seed, criterion, seg.scores)
             assert_near(seg.bounds, bounds[1:-1])
 
@@ -607,3 +619,256 @@ def test_split_merge_on_simulated_data(simulated, bounds):
                                      ss.n_states, ss.n_actions, seed=seed)
         assert_near(atoms_to_ft(tested), bounds[1:-1])
         assert all(v <= 0.05 for v in p)
+
+
+# --------------------------------------------------------------------------------------------
+# sections that the data support (issue 16): the one-standard-error rule, the minimum
+# length, the honest neighbour test, the change view, the road window
+# --------------------------------------------------------------------------------------------
+
+def test_one_se_rule_takes_the_smallest_k_within_one_standard_error():
+    # K = 2 beats K = 1 by 3 in total, but the folds disagree (differences -2, +6, -1):
+    # SE = sqrt(3) * sd(differences) = 7.55 > 3, so K = 1 is taken; K = 3 beats K = 1 by 30
+    # with every fold agreeing, so when it is the best it is taken
+    folds = {1: [-100.0, -110.0, -90.0], 2: [-102.0, -104.0, -91.0]}
+    k, best, se = one_se_k({1: -300.0, 2: -297.0}, folds)
+    diff = np.array([-100 + 102, -110 + 104, -90 + 91])
+    assert best == 2 and k == 1
+    assert se[1] == pytest.approx(math.sqrt(3) * diff.std(ddof=1)) and se[2] == 0.0
+    folds[3] = [-90.0, -100.0, -80.0]
+    k, best, se = one_se_k({1: -300.0, 2: -297.0, 3: -270.0}, folds)
+    assert (k, best) == (3, 3) and se[1] == 0.0  # the same gain in every fold: no noise
+    # a tie goes to the smaller K
+    assert one_se_k({1: -5.0, 2: -5.0}, {1: [-2.0, -3.0], 2: [-3.0, -2.0]})[:2] == (1, 1)
+
+
+def test_segment_takes_no_k_whose_gain_is_within_noise():
+    df = synth(31, (0.0, 440.0, 840.0, 1200.0), n_vehicles=300)
+    c = counts_of(df)
+    folds = fold_counts(df["y"], df["state"], df["action"], df["vehicle"], 40, 7, seed=0)
+    seg = segment(c, folds=folds, min_atoms=20)
+    best = segment(c, folds=folds, min_atoms=20, rule="best")
+    assert seg.rule == "1se" and seg.best_k == best.k and seg.k <= best.k
+    assert seg.scores[seg.k] >= seg.scores[seg.best_k] - seg.se[seg.k]
+    assert all(seg.scores[k] < seg.scores[seg.best_k] - seg.se[k] for k in range(1, seg.k))
+    assert seg.k == 3
+    assert_near(seg.bounds, [440.0, 840.0])
+    with pytest.raises(InputError, match="rule"):
+        segment(c, folds=folds, rule="aic")
+
+
+def test_segment_sections_are_at_least_the_minimum_length_by_default(tmp_path):
+    # sparse data at the road's ends invite slivers; the stage's default minimum is 50 ft
+    df = synth(32, (0.0, 440.0, 840.0, 1200.0), n_vehicles=300)
+    run = make_run(tmp_path, df)
+    res = sections_run(run, method="segment")
+    cfg = res["config"]
+    assert cfg["min_length_ft"] == 50.0 and cfg["k_rule"] == "1se"
+    assert all(hi - lo >= 50.0 - 1e-9 for b in res["bounds_by_k"].values() for lo, hi in b)
+    assert set(res["se_by_k"]) == set(res["scores"]) and res["se_by_k"][str(res["best_k"])] == 0.0
+    assert all(len(v) == 5 for v in res["fold_scores_by_k"].values())
+    for k, v in res["fold_scores_by_k"].items():
+        assert sum(v) == pytest.approx(res["scores"][k], rel=1e-9)
+    # the recorded settings repeat it; a file from before the rule took the best K, no minimum
+    ss = thesis()
+    assert np.array_equal(find_bounds(df, ss.n_states, ss.n_actions, cfg), res["bounds"])
+    old = {k: v for k, v in cfg.items() if k not in ("k_rule", "min_length_ft")}
+    from mergeirl.sections import recorded_options
+    opts = recorded_options(old)
+    assert (opts.k_rule, opts.segment_min_length_ft) == ("best", 0.0)
+    unconstrained = sections_run(run, method="segment", segment_min_length_ft=0.0)
+    assert unconstrained["config"]["min_length_ft"] == 0.0
+
+
+def _chosen_cut_p(seed: int, null: str) -> float:
+    """The neighbour test's p-value at the cut where single-policy data differ most."""
+    df = synth(200 + seed, n_vehicles=150, single=True, n_states=20)
+    y, s, a, v = (df[c].to_numpy() for c in ("y", "state", "action", "vehicle"))
+    c = atom_counts(y, s, a, 20, 7)
+    cum = np.concatenate([np.zeros((1, 20, 7)), np.cumsum(c, 0)])
+    cand = list(range(20, N_ATOMS - 19, 4))
+    d = [section_distance(cum[k], cum[N_ATOMS] - cum[k]) for k in cand]
+    mid = cand[int(np.nanargmax(d))]
+    return neighbour_test(y, s, a, v, 20, 7, 0, mid, N_ATOMS, n_draws=49, seed=seed, null=null)[1]
+
+
+def test_scan_null_is_calibrated_for_a_chosen_cut_on_single_policy_data():
+    """Choosing the cut where the data differ most makes the fixed-cut null's p-values too
+    small; the scan null re-chooses the cut on every draw, and its p-values are about
+    uniform (20 data sets, 49 draws each)."""
+    scan = np.array([_chosen_cut_p(seed, "scan") for seed in range(20)])
+    fixed = np.array([_chosen_cut_p(seed, "fixed") for seed in range(20)])
+    assert np.sum(scan <= 0.05) <= 3 and np.sum(scan <= 0.5) <= 14
+    assert 0.3 <= scan.mean() <= 0.7
+    assert np.sum(fixed <= 0.05) > np.sum(scan <= 0.05) and fixed.mean() < scan.mean()
+
+
+@pytest.mark.parametrize("unseen", ["drop", "zero", "pairs"])
+def test_compiled_cut_distances_are_eq_3_1_averaged_over_states(unseen):
+    from mergeirl.sections import _RULE_CODE, _cut_distances
+
+    rng = np.random.default_rng(7)
+    part = rng.poisson(0.3, (12, 20 * 7)).astype(np.int64)
+    left = np.cumsum(part[:-1], 0)
+    right = part.sum(0)[None] - left
+    expect = [section_distance(lft.reshape(20, 7), rgt.reshape(20, 7), unseen=unseen)
+              for lft, rgt in zip(left, right, strict=True)]
+    assert np.allclose(_cut_distances(part, 7, _RULE_CODE[unseen]), expect, equal_nan=True)
+
+
+def test_scan_null_keeps_a_true_bound_and_is_seeded():
+    df = synth(21, (0.0, 440.0, 840.0, 1200.0), n_vehicles=400)
+    d, p = _cut(df, 200.0, 440.0, 700.0, n_draws=49, null="scan")
+    assert p == 0.02  # no null draw reaches the true bound's distance, wherever it cuts
+    assert _cut(df, 200.0, 440.0, 700.0, n_draws=49, null="scan") == (d, p)
+    assert d == _cut(df, 200.0, 440.0, 700.0, n_draws=49, null="fixed")[0]
+    # a pair too short for any other cut: only the chosen one is scanned
+    assert _cut(df, 400.0, 440.0, 480.0, n_draws=19, null="scan")[1] <= 0.1
+    with pytest.raises(InputError, match="null"):
+        _cut(df, 200.0, 440.0, 700.0, null="bootstrap")
+
+
+def test_change_view_peaks_at_the_true_bounds_and_stays_in_its_band_elsewhere():
+    df = synth(33, (0.0, 440.0, 840.0, 1200.0), n_vehicles=300)
+    args = (df["y"], df["state"], df["action"], df["vehicle"], 40, 7)
+    view = change_view(*args, n_boot=100, seed=1)
+    assert set(view) == {"y", "lo", "hi", "distance", "band", "pairs"}
+    assert all(view[k].shape == (24,) for k in view)
+    assert view["y"][0] == 25.0 and view["y"][-1] == 1175.0
+    assert view["pairs"].sum() == int(((df["y"] >= 0) & (df["y"] < 1200)).sum())
+    above = view["distance"] > view["band"]
+    # the bins whose window (the bin and its neighbours) holds a true bound, and the others
+    near = np.zeros(24, bool)
+    for bound in (440.0, 840.0):
+        near |= (view["lo"] - 50.0 <= bound) & (bound < view["hi"] + 50.0)
+        assert above[(view["lo"] <= bound) & (bound < view["hi"])].all()  # the bound's own bin
+    assert above[~near].sum() <= 2  # about 5% of 18 bins without a change
+    assert np.all(view["band"] > 0)
+    again = change_view(*args, n_boot=100, seed=1)
+    assert np.array_equal(again["band"], view["band"])
+    # single policy: (almost) every bin within its band; another window and bin width
+    single = synth(34, single=True, n_vehicles=300)
+    one = change_view(single["y"], single["state"], single["action"], single["vehicle"], 40, 7,
+                      n_boot=100, bin_ft=100.0, road=(100.0, 1100.0))
+    assert one["y"].tolist() == [150.0 + 100 * k for k in range(10)]
+    assert (one["distance"] > one["band"]).sum() <= 1
+    with pytest.raises(InputError, match="n_boot"):
+        change_view(*args, n_boot=0)
+    with pytest.raises(InputError, match="bin_ft"):
+        change_view(*args, bin_ft=-1.0)
+
+
+def test_sections_json_holds_the_change_view(tmp_path):
+    run = make_run(tmp_path, synth(35, (0.0, 300.0, 700.0, 1200.0), n_vehicles=200))
+    res = sections_run(run, method="segment", change_draws=30)
+    view = json.loads((run / SECTIONS_JSON).read_text())["change_view"]
+    assert view == res["change_view"] and len(view["y"]) == 24 and view["n_boot"] == 30
+    assert len(view["distance"]) == len(view["band"]) == len(view["pairs"]) == 24
+    assert res["config"]["change_view"]["bin_ft"] == 50.0
+    assert sections_run(run, method="segment", change_draws=0)["change_view"] is None
+
+
+def _far_run_file(tmp_path):
+    """A native NGSIM file whose lane-6 frames lie at 1300-2400 ft (the simulator's road
+    moved 1300 ft downstream)."""
+    from mergeirl.simulate import write_ngsim
+
+    frames = simulate(seed=3, n_vehicles=150).frames.copy()
+    frames["local_y"] = frames["local_y"] + 1300.0
+    frames = frames[frames["local_y"] < 2400.0]
+    return write_ngsim(tmp_path / "far.txt", frames)
+
+
+def test_road_window_runs_end_to_end_through_sections(tmp_path, capsys):
+    from mergeirl.runfolder import load_road
+
+    path = _far_run_file(tmp_path)
+    run = tmp_path / "run"
+    # the thesis's window holds none of these frames: one line, exit 2, nothing written
+    assert cli.main(["extract", str(path), "--run", str(run), "--samples", "5",
+                     "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "road" in err and "0,1200" in err
+    assert not (run / "trajectories.parquet").exists()
+    assert cli.main(["extract", str(path), "--run", str(run), "--samples", "5", "--road",
+                     "1200,2400", "--no-progress"]) == 0
+    assert load_road(run) == (1200.0, 2400.0)
+    assert json.loads((run / "extract.json").read_text())["config"]["road"] == [1200.0, 2400.0]
+    assert load_bounds(run).tolist() == [[1200.0, 2400.0]]  # no sections.json yet
+    for method in ("segment", "splitmerge"):
+        assert cli.main(["sections", str(run), "--method", method, "--draws", "19", "--quiet"]) == 0
+        data = json.loads((run / SECTIONS_JSON).read_text())
+        assert_tiles(data["bounds"], road=(1200.0, 2400.0))
+        assert data["config"]["road"] == [1200.0, 2400.0]
+        assert data["road_profile"]["y"][0] == 1205.0 and data["change_view"]["y"][0] == 1225.0
+        assert sum(data["support"]) > 0
+    capsys.readouterr()
+    # the pooled model and the fallback take the window too
+    from mergeirl.tasks import task_counts, whole_road
+
+    traj = pd.read_parquet(run / "trajectories.parquet")
+    N, _ = task_counts(traj, whole_road(load_road(run)), 154, 7)
+    assert N.sum() == int(((traj["y"] >= 1200) & (traj["y"] < 2400)).sum()) > 0
+
+
+@pytest.mark.parametrize("value", ["1200", "2400,1200", "a,b", "0,nan", "1,2,3"])
+def test_bad_road_window_is_one_line_exit_2(tmp_path, capsys, value):
+    path = tmp_path / "x.txt"
+    path.write_text("")
+    assert cli.main(["extract", str(path), "--run", str(tmp_path / "r"), f"--road={value}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--road" in err
+    toml = tmp_path / "c.toml"
+    toml.write_text(f'[extract]\nroad = "{value}"\n')
+    from mergeirl.config import load_config
+
+    with pytest.raises(InputError, match="extract.road"):
+        load_config(toml)
+
+
+def test_road_window_config_key_and_predict_follows_the_sections():
+    from mergeirl.config import load_config, stage_options
+    from mergeirl.predict import Predictor
+
+    cfg = load_config(None, {"extract.road": "1200,2400"})
+    assert stage_options(cfg, "extract")["road"] == "1200,2400"
+    assert load_config()["extract"]["road"] == "0,1200"  # the thesis's window by default
+    ss = thesis()
+    pol = np.full((2, ss.n_states, ss.n_actions), 1.0 / ss.n_actions)
+    pred = Predictor(pol, np.array([[1200.0, 1800.0], [1800.0, 2400.0]]), ss)
+    assert pred.predict(1200.0, 50.0, 0.0).section == 0
+    assert pred.predict(2399.9, 50.0, 0.0).section == 1
+    with pytest.raises(InputError, match="outside the road's sections \\(1200-2400 ft\\)"):
+        pred.predict(100.0, 50.0, 0.0)
+
+
+def _blend_gain(sim, half: float) -> float:
+    """Log-likelihood of car A's actions within ``half`` ft of the inner bounds under the
+    blended policies minus under the section holding y (the simulator's truth)."""
+    pol = np.asarray(sim.truth["policies"])
+    edges = np.asarray(sim.truth["bounds"])[1:, 0]
+    df = sim.car_a
+    y, s, a = df["y"].to_numpy(), df["state"].to_numpy(), df["action"].to_numpy()
+    m = np.searchsorted(edges, y, side="right")
+    gain = 0.0
+    for k, e in enumerate(edges):
+        zone = np.abs(y - e) < half
+        t = (half - np.abs(y[zone] - e)) / (2 * half)  # the neighbour's weight
+        other = np.where(m[zone] == k, k + 1, k)  # below the bound: section k, the next blends in
+        p_own = pol[m[zone], s[zone], a[zone]]
+        p_mix = (1 - t) * p_own + t * pol[other, s[zone], a[zone]]
+        gain += float(np.sum(np.log(p_mix) - np.log(p_own)))
+    return gain
+
+
+def test_simulated_policies_blend_over_the_transition_and_the_truth_records_it():
+    wide = simulate(seed=2, n_vehicles=150, transition_ft=100.0)
+    step = simulate(seed=2, n_vehicles=150, transition_ft=0.0)
+    assert wide.truth["transition_ft"] == 100.0 and step.truth["transition_ft"] == 0.0
+    assert wide.truth["bounds"] == [[0.0, 440.0], [440.0, 840.0], [840.0, 1200.0]]
+    # within 50 ft of a bound the actions follow the blend, not the section's own policy
+    assert _blend_gain(wide, 50.0) > 20.0
+    assert _blend_gain(step, 50.0) < -20.0
+    assert simulate(seed=2, n_vehicles=20, single_policy=True).truth["transition_ft"] == 0.0
+    with pytest.raises(InputError, match="transition_ft"):
+        simulate(seed=2, n_vehicles=20, sections=[0.0, 40.0, 1200.0], transition_ft=50.0)

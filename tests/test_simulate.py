@@ -288,3 +288,37 @@ def test_cli_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str],
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "error" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_planning_truth_plans() -> None:
+    """The planning truth's values vary across states and its policy is not softmax(c R):
+    the look-ahead shapes it (issue 15); the myopic truth's is softmax(c R)."""
+    from mergeirl.sections import hellinger
+
+    plan = sim_mod.true_model(SS, sim_mod.section_styles(3, "planning"))
+    myopic = sim_mod.true_model(SS, sim_mod.section_styles(3, "myopic"))
+    for m in range(3):
+        v_plan = plan["Q"][m].max(axis=1)
+        assert np.ptp(v_plan) > 100.0 and np.ptp(myopic["Q"][m].max(axis=1)) < 1e-6
+        greedy = solve.softmax_policy(plan["rewards"][m], plan["c"][m])
+        assert hellinger(plan["policies"][m], greedy).mean() > 0.3
+        assert np.allclose(myopic["policies"][m],
+                           solve.softmax_policy(myopic["rewards"][m], myopic["c"][m]), atol=1e-6)
+    # the sections' preferred gaps separate their policies through the future term
+    assert hellinger(plan["policies"][0], plan["policies"][1]).mean() > 0.05
+    # the policy brakes when closing fast on a near leader, accelerates when falling back
+    acc = SS.action_center(np.arange(SS.n_actions))
+    near_closing = SS.state_of(np.array([20.0]), np.array([20.0]))[0]
+    far_opening = SS.state_of(np.array([150.0]), np.array([-20.0]))[0]
+    assert plan["policies"][0][near_closing] @ acc < -3 < 3 < plan["policies"][0][far_opening] @ acc
+
+
+def test_planning_truth_traffic_and_record(tmp_path: Path) -> None:
+    run = simulate(seed=2, n_vehicles=150, truth="planning")
+    assert run.truth["truth"] == "planning" and run.truth["reward_model"]["form"] == "planning_reward"
+    assert set(run.truth["styles"][0]) >= {"gap_target", "comfort", "c"}
+    lane6 = run.frames[run.frames["lane"] == 6]
+    assert lane6["vel"].median() > 15
+    assert simulate(seed=2, n_vehicles=40).truth["truth"] == "myopic"
+    with pytest.raises(InputError, match="truth"):
+        simulate(seed=2, n_vehicles=40, truth="clairvoyant")

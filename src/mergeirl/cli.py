@@ -2,13 +2,17 @@
 
 Each sub-command lives in ``mergeirl.commands.<name>`` and exposes ``HELP`` (one line),
 ``add_arguments(parser)`` and ``main(args) -> int``.  User errors (:class:`InputError`,
-bad arguments) print one line ``mergeirl <cmd>: error: ...`` and exit with code 2.
+bad arguments) print one line ``mergeirl <cmd>: error: ...`` and exit with code 2; any
+other exception (a bug) prints one line ``mergeirl <cmd>: internal error: ...`` and exits
+with code 1 (``MERGEIRL_DEBUG=1`` shows its traceback instead).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -50,15 +54,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@functools.lru_cache(maxsize=1)
+def _parser() -> argparse.ArgumentParser:
+    # building every command's flags from the option records takes about a second: once
+    # per process (parsing does not change a parser)
+    return build_parser()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "_main", None):
-        parser.print_help()
-        return 2
-    prog = f"mergeirl {args.command}"
+    prog = "mergeirl"
     try:
-        return int(args._main(args) or 0)
+        parser = _parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "_main", None):
+            parser.print_help()
+            return 2
+        prog = f"mergeirl {args.command}"
+        # the command's main looked up now, not when the parser was built
+        run = getattr(_load(args.command), "main", args._main)
+        return int(run(args) or 0)
     except InputError as exc:
         msg = " ".join(str(exc).split())
         sys.stderr.write(f"{prog}: error: {msg}\n")
@@ -66,7 +80,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted (work done so far is kept where the stage supports resuming)\n")
         return 130
-
+    except Exception as exc:  # a bug, not bad input: still one line, unless asked for more
+        if os.environ.get("MERGEIRL_DEBUG"):
+            raise
+        msg = " ".join(f"{type(exc).__name__}: {exc}".split())
+        sys.stderr.write(f"{prog}: internal error: {msg} (set MERGEIRL_DEBUG=1 for the "
+                         f"traceback)\n")
+        return 1
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -6,7 +6,8 @@ fitted on the training vehicles only:
 
 * ``model`` -- the multitask IRL fit, one task per section (thesis Ch. 4), refitted with the
   run's method and options;
-* ``pooled`` -- one shared IRL policy for the whole road (a single task, 0-1200 ft): the
+* ``pooled`` -- one shared IRL policy for the whole road (a single task over the span of the
+  sections, the run's road window, by default 0-1200 ft): the
   "no tasks" hypothesis the thesis argues against;
 * ``empirical`` -- per-section, per-state action frequencies with Dirichlet smoothing
   (behaviour cloning, no rewards);
@@ -24,7 +25,7 @@ from __future__ import annotations
 import functools
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -32,10 +33,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from mergeirl import provenance
 from mergeirl.errors import InputError
+from mergeirl.generalise import DEFAULT_MODELS, MODELS, parse_models
 from mergeirl.io import read_json, write_json
 from mergeirl.mdp import MDP
-from mergeirl.options import Options, option
+from mergeirl.options import OptionError, Options, option
 from mergeirl.runfolder import (
     EVALUATION_JSON,
     SECTIONS_JSON,
@@ -45,7 +48,8 @@ from mergeirl.runfolder import (
     load_trajectories,
     require_run,
 )
-from mergeirl.sections import find_bounds, hellinger  # Eq 3.1, the one definition
+from mergeirl.scoring import policy_error  # noqa: F401 (re-exported)
+from mergeirl.sections import find_bounds
 
 # heldout_split and score_policy live in tasks (inference's model comparison uses them too)
 from mergeirl.tasks import (  # noqa: F401
@@ -71,30 +75,6 @@ def empirical_policy(N: np.ndarray, smoothing: float = 1.0) -> np.ndarray:
         raise InputError(f"smoothing: must be positive, got {smoothing}")
     N = np.asarray(N, dtype=np.float64)
     return (N + smoothing) / (N.sum(axis=-1, keepdims=True) + N.shape[-1] * smoothing)
-
-
-def policy_error(policy: np.ndarray, bounds: Any, true_policy: np.ndarray, true_bounds: Any,
-                 traj: pd.DataFrame) -> float:
-    """Visit-weighted mean Hellinger distance between fitted and true policies.
-
-    Each frame of ``traj`` on the road is one visit at (y, state): it compares the fitted
-    policy of the section holding y with the true policy of the true section holding y at
-    that state, so sections are matched by position, frame-weighted, whatever their number.
-    """
-    b, tb = check_bounds(bounds), check_bounds(true_bounds)
-    y = traj["y"].to_numpy()
-    m, mt = section_of(y, b), section_of(y, tb)
-    keep = (m >= 0) & (mt >= 0)
-    if not keep.any():
-        return float("nan")
-    policy, true_policy = np.asarray(policy), np.asarray(true_policy)
-    M, Mt, S = policy.shape[0], true_policy.shape[0], policy.shape[1]
-    s = traj["state"].to_numpy()[keep].astype(np.int64)
-    # Visits per (fitted section, true section, state), and the distance at each.
-    key = (m[keep] * Mt + mt[keep]) * S + s
-    weight = np.bincount(key, minlength=M * Mt * S).reshape(M, Mt, S)
-    d = hellinger(policy[:, None], true_policy[None, :])
-    return float(np.sum(weight * d) / np.sum(weight))
 
 
 def bound_error(bounds: Any, true_bounds: Any) -> dict[str, Any]:
@@ -149,6 +129,9 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
              fraction: float = 0.2, split_seed: int = 0, method: str = "mcmc", smoothing: float = 1.0,
              fitter: Fitter | None = None, progress: bool = True,
              refind: Callable[[pd.DataFrame], Any] | None = None,
+             compare: Sequence[str] = (), folds: int = 1, curve: bool = False,
+             unseen: bool = True, calibrate: bool = True, refit_draws: int = 0,
+             settings: dict[str, dict[str, Any]] | None = None,
              **fit_options: Any) -> dict[str, Any]:
     """Split ``traj`` by vehicle (``fraction`` held out, seeded by ``split_seed``), fit the
     model (per section) and the pooled model (whole road) on the training vehicles with
@@ -158,9 +141,16 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     :func:`mergeirl.inference.fit`.  With ``refind(train) -> bounds`` the sections are found
     again on the training vehicles alone (``bounds`` is then only reported, as
     ``bounds_all_vehicles``), so that held-out vehicles do not choose their own sections.
+    ``compare`` names the models of :mod:`mergeirl.generalise` to fit and score on the same
+    split (blocks ``cv``, ``unseen_cells``, ``calibration``, and with ``curve`` the learning
+    curve; ``folds`` >= 2 makes ``cv`` K-fold by vehicle); ``settings[name]`` are an IRL
+    entry's fit options (the run's model gets ``fit_options``) and ``refit_draws`` > 0 sets
+    the draws per chain of every NUTS fit of the comparison and of the refits.
     Returns the content of ``evaluation.json``.
     """
     fitter = fitter or _default_fitter
+    if refit_draws > 0 and method == "mcmc":
+        fit_options = {**fit_options, "draws": int(refit_draws)}
     b_all = check_bounds(bounds)
     b = b_all
     S, A = mdp.n_states, mdp.n_actions
@@ -177,14 +167,14 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     say(f"evaluate: fitting {method} on {train['vehicle'].nunique()} training vehicles "
         f"({b.shape[0]} sections)")
     t0 = time.perf_counter()
-    model = fitter(method, N, n_traj, mdp, progress=progress, **fit_options)
+    model = _fit(fitter, method, train, b, mdp, progress, fit_options)
     t_model = time.perf_counter() - t0
 
-    road = whole_road()
+    road = whole_road((b[0, 0], b[-1, 1]))  # the sections tile the run's road window
     N1, n1 = task_counts(train, road, S, A)
     say(f"evaluate: fitting the pooled {method} model (one task, whole road)")
     t0 = time.perf_counter()
-    pooled = fitter(method, N1, n1, mdp, progress=progress, **fit_options)
+    pooled = _fit(fitter, method, train, road, mdp, progress, fit_options)
     t_pooled = time.perf_counter() - t0
 
     policies: dict[str, tuple[np.ndarray, np.ndarray]] = {
@@ -239,6 +229,82 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
             "relative_gap_to_truth": gap,
             **bound_error(b, truth["bounds"]),
         }
+    if compare:
+        out.update(_comparison(train, test, traj, mdp, b, compare, fitter=fitter,
+                               method=method, model=model, fit_options=fit_options,
+                               settings=settings or {}, truth=truth, folds=folds, curve=curve,
+                               unseen=unseen, calibrate=calibrate, draws=refit_draws,
+                               seed=int(fit_options.get("seed", 0)), split_seed=split_seed,
+                               progress=progress))
+    return out
+
+
+def _fit(fitter: Fitter, method: str, train: pd.DataFrame, bounds: np.ndarray, mdp: MDP,
+         progress: bool, fit_options: dict[str, Any]) -> Any:
+    """The run's model refitted on the training frames (the structured model with its
+    estimated overdispersion, :func:`mergeirl.generalise.fit_irl`)."""
+    if fit_options.get("model") == "structured":
+        from mergeirl.generalise import fit_irl
+
+        opts = {k: v for k, v in fit_options.items() if k not in ("model", "seed")}
+        return fit_irl(fitter, "structured", method, train, mdp, bounds, opts,
+                       seed=int(fit_options.get("seed", 0)), progress=progress)
+    N, n_traj = task_counts(train, bounds, mdp.n_states, mdp.n_actions)
+    return fitter(method, N, n_traj, mdp, progress=progress, **fit_options)
+
+
+def _entry_of(fit_options: dict[str, Any], method: str) -> str | None:
+    """The comparison's name for the run's (model, method), if it has one."""
+    from mergeirl.generalise import IRL
+
+    key = (fit_options.get("model", "thesis"), method)
+    return next((n for n, (mo, me, fixed) in IRL.items() if (mo, me) == key and not fixed), None)
+
+
+def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp: MDP,
+                b: np.ndarray, names: Sequence[str], *, fitter: Fitter, method: str, model: Any,
+                fit_options: dict[str, Any], settings: dict[str, dict[str, Any]],
+                truth: dict[str, np.ndarray] | None, folds: int, curve: bool, unseen: bool,
+                calibrate: bool, draws: int, seed: int, split_seed: int,
+                progress: bool) -> dict[str, Any]:
+    """The blocks ``cv``, ``curve``, ``unseen_cells`` and ``calibration`` (issue 15)."""
+    from mergeirl import generalise as gen
+    from mergeirl import scoring
+
+    names = gen.parse_models(names)
+    settings = dict(settings)
+    run_entry = _entry_of(fit_options, method)
+    if run_entry is not None:
+        settings[run_entry] = {k: v for k, v in fit_options.items() if k != "model"}
+    reuse: dict[str, gen.Fitted] = {}
+    if run_entry in names:
+        reuse[run_entry] = gen.Fitted(np.asarray(model.policy_mean), b, gen._draws_of(model),
+                                      0.0, dict(getattr(model, "_dispersion", {})))
+    kw: dict[str, Any] = {"fitter": fitter, "settings": settings, "seed": seed, "draws": draws}
+    t0 = time.perf_counter()
+    fits = gen.fit_models(train, mdp, b, names, progress=progress, reuse=reuse, **kw)
+    on = test.loc[(test["y"] >= b[0, 0]) & (test["y"] < b[-1, 1])]
+    vehicles = np.unique(on["vehicle"].to_numpy())
+    out: dict[str, Any] = {"models": list(names), "compare_draws": int(draws) or None}
+    if folds >= 2:
+        out["cv"] = gen.cross_validate(traj, mdp, b, names, folds=folds, truth=truth,
+                                       progress=progress, **kw)
+    else:
+        out["cv"] = {"folds": 1, "split_seed": split_seed,
+                     **scoring.score_table(gen.per_vehicle(fits, on, vehicles, truth),
+                                           gen.BASELINES)}
+    out["fit_info"] = {name: {"seconds": f.seconds, **{k: v for k, v in f.info.items()
+                                                        if k != "pareto_k"}}
+                       for name, f in fits.items()}
+    if truth is not None:
+        out["policy_error"] = gen.policy_errors(fits, truth, traj)
+    out["curve"] = (gen.learning_curve(train, test, mdp, b, names, truth=truth, full=fits,
+                                       progress=progress, **kw) if curve else None)
+    out["unseen_cells"] = (gen.unseen_cells(train, test, mdp, b, names, truth=truth,
+                                            progress=progress, **kw) if unseen else None)
+    out["calibration"] = (gen.calibrate(fits, train, on, mdp, seed=seed) if calibrate
+                          else None)
+    out["comparison_seconds"] = time.perf_counter() - t0
     return out
 
 
@@ -271,8 +337,33 @@ class EvaluateOptions(Options):
     truth: str | None = option(None, metavar="FILE",
                                help="truth.json of simulated data: adds policy and "
                                     "section-bound errors")
+    models: str = option(",".join(DEFAULT_MODELS), metavar="M1,M2,...",
+                         help=f"models compared on the same vehicles, among {', '.join(MODELS)} "
+                              f"(none: only the run's model and the heldout baselines)")
+    folds: int = option(1, ge=1, metavar="K",
+                        help="K-fold cross-validation by vehicle (1: the one split)")
+    curve: bool = option(False, help="add the learning curve: every model trained on 2, 5, "
+                                     "10, 25 and 100%% of the training vehicles")
+    unseen: bool = option(True, cli=False,
+                          help="score a seeded 10% of the visited cells removed from training")
+    calibrate: bool = option(True, cli=False,
+                             help="posterior predictive coverage, persistence and PSIS-LOO")
+    refit_draws: int = option(0, ge=0, metavar="N",
+                              help="draws per chain of every NUTS refit (0: each model's own)")
+
+    def check(self) -> None:
+        if self.models.strip().lower() != "none":
+            try:
+                parse_models(self.models)
+            except InputError as exc:
+                raise OptionError("models", str(exc).split(": ", 1)[-1]) from None
+
+    def compared(self) -> tuple[str, ...]:
+        """The models of ``models`` (empty for ``none``)."""
+        return () if self.models.strip().lower() == "none" else parse_models(self.models)
 
 
+@provenance.stage("evaluate", EvaluateOptions)
 def evaluate_run(run: Path | str, *, options: EvaluateOptions | None = None,
                  method: str | None = None, progress: bool = True, fit_seed: int | None = None,
                  keep_sections: bool = False, **overrides: Any) -> dict[str, Any]:
@@ -320,10 +411,14 @@ def evaluate_run(run: Path | str, *, options: EvaluateOptions | None = None,
             refind = functools.partial(find_bounds, n_states=ss.n_states, n_actions=ss.n_actions,
                                        config=config)
     out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, split_seed=seed,
-                   method=method, progress=progress, refind=refind, **settings)
+                   method=method, progress=progress, refind=refind, compare=opts.compared(),
+                   folds=opts.folds, curve=opts.curve, unseen=opts.unseen,
+                   calibrate=opts.calibrate, refit_draws=opts.refit_draws, **settings)
     if truth is not None:
         out["truth"]["file"] = str(truth)
     out["config"] = {"fraction": fraction, "seed": seed, "method": method,
+                     "models": list(opts.compared()), "folds": opts.folds, "curve": opts.curve,
+                     "refit_draws": opts.refit_draws,
                      "keep_sections": keep_sections,
                      "truth": str(truth) if truth is not None else None, "fit_options": settings}
     write_json(run / EVALUATION_JSON, _finite(out))

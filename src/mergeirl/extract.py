@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mergeirl import __version__, runfolder
+from mergeirl import __version__, provenance, runfolder
 from mergeirl.errors import InputError
 from mergeirl.features import car_a_frames
 from mergeirl.io import save_npz, write_json, write_parquet
@@ -34,6 +34,7 @@ from mergeirl.ngsim import read_frames
 from mergeirl.options import Options, option
 from mergeirl.statespace import StateSpace
 from mergeirl.statespace import get as get_statespace
+from mergeirl.tasks import ROAD, format_road, parse_road
 
 #: The frames-table columns the extract stage needs.
 READ_COLUMNS = ("vehicle", "frame", "local_y", "length", "vel", "acc", "lane", "preceding",
@@ -56,6 +57,12 @@ class ExtractOptions(Options):
                             help="transition-model samples per state and action (Fig 2.5)")
     seed: int = option(0, ge=0, help="seed of the transition model")
     gamma: float = option(0.99, gt=0, lt=1, cli=False, help="discount factor of the MDP")
+    road: str = option(format_road(ROAD), metavar="LO,HI",
+                       help="car A's road window in ft (Local_Y), read by every later stage; "
+                            "frames outside it feed no task")
+
+    def check(self) -> None:
+        parse_road(self.road)  # an OptionError naming the option as the user wrote it
 
 
 def _statespace(spec: str | StateSpace | None) -> StateSpace:
@@ -71,6 +78,7 @@ def label(car: pd.DataFrame, ss: StateSpace) -> pd.DataFrame:
     return out[list(runfolder.TRAJECTORY_COLUMNS)]
 
 
+@provenance.stage("extract", ExtractOptions)
 def extract_run(inputs: Sequence[Path | str], run: Path | str, *,
                 options: ExtractOptions | None = None, progress: bool = True,
                 **overrides: Any) -> dict[str, Any]:
@@ -85,7 +93,9 @@ def extract_run(inputs: Sequence[Path | str], run: Path | str, *,
     (:mod:`mergeirl.features`, gap with ``default_length`` for zero lengths).  The transition
     model takes ``n_samples`` samples per (state, action) with ``seed`` (Fig 2.5, dt = 0.1 s).
     Returns the content written to ``extract.json``: rows_read, lane_rows,
-    duplicates_dropped, dropped (by reason), vehicles, trajectories, frames,
+    duplicates_dropped, rows_dropped (rows left out by the reader, by reason: exact and
+    differing duplicates, other locations), own_leader_rows, dropped (car-A frames, by
+    reason), vehicles, trajectories, frames,
     frames_per_state, states_visited, config.
     """
     t_start = time.perf_counter()
@@ -123,6 +133,11 @@ def extract_run(inputs: Sequence[Path | str], run: Path | str, *,
         raise InputError(f"{files[0]}: no lane-{lane} frame has a leader in the same frame "
                          f"(dropped: {dropped})")
     traj = label(car, ss)
+    road = parse_road(opts.road)
+    y = traj["y"].to_numpy()
+    if not np.any((y >= road[0]) & (y < road[1])):
+        raise InputError(f"road: no car-A frame lies in the road window {opts.road} ft (car A's "
+                         f"frames lie at {np.nanmin(y):.1f}-{np.nanmax(y):.1f} ft)")
     t_features = time.perf_counter()
 
     from mergeirl.dynamics import transition_model  # imported late: a heavy, separate stage
@@ -131,8 +146,9 @@ def extract_run(inputs: Sequence[Path | str], run: Path | str, *,
                          n_samples=n_samples, seed=seed, dt=DT)
     t_dynamics = time.perf_counter()
 
-    config = {"inputs": [str(p) for p in files], "lane": lane, "location": location,
-              "statespace": ss.name, "default_length": float(default_length),
+    # A native file has no Location column: record that the option did not apply (None).
+    config = {"inputs": [str(p) for p in files], "lane": lane, "location": stats.location,
+              "statespace": ss.name, "default_length": float(default_length), "road": list(road),
               "n_samples": n_samples, "seed": seed, "gamma": float(gamma), "dt": DT}
     per_state = np.bincount(traj["state"].to_numpy(), minlength=ss.n_states)
     summary: dict[str, Any] = {
@@ -141,6 +157,8 @@ def extract_run(inputs: Sequence[Path | str], run: Path | str, *,
         "lane_rows": lane_rows,
         "duplicates_dropped": stats.duplicates_dropped,
         "duplicates_differing": stats.duplicates_differing,
+        "rows_dropped": stats.dropped,
+        "own_leader_rows": stats.own_leader,
         "dropped": dropped,
         "vehicles": int(traj["vehicle"].nunique()),
         "trajectories": int(traj["trajectory"].nunique()),
@@ -151,12 +169,14 @@ def extract_run(inputs: Sequence[Path | str], run: Path | str, *,
                                          minlength=ss.n_actions).tolist(),
         "formats": list(stats.formats),
         "periods": list(stats.periods),
+        "periods_by": list(stats.periods_by),
         "id_stride": stats.id_stride,
         "config": config,
     }
     mdp_meta = {"statespace": ss.to_dict(), "gamma": float(gamma), "dt": DT,
                 "n_samples": n_samples, "seed": seed, "inputs": config["inputs"], "lane": lane,
-                "location": location, "default_length": float(default_length),
+                "location": stats.location, "default_length": float(default_length),
+                "road": list(road),
                 "frames": int(len(traj))}
 
     run.mkdir(parents=True, exist_ok=True)

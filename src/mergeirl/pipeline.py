@@ -6,11 +6,14 @@ configuration into the folder as ``config.toml``.  :func:`demo` first simulates 
 default synthetic traffic (three sections with known rewards, :mod:`mergeirl.simulate`)
 into ``RUN/data`` and then runs the pipeline on it, with the simulator's truth given to
 the evaluation.  Each stage prints one line with its timing (to stderr) beside its own
-progress bars.
+progress bars.  As make would, a stage whose outputs are in the folder and whose recorded
+inputs and settings are the current ones is skipped, and says so
+(:func:`mergeirl.provenance.up_to_date`).
 """
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -49,14 +52,49 @@ def _stage(k: int, name: str, progress: bool, work: Callable[[], Any],
     return out
 
 
+def _calls(paths: list[Path], run: Path, cfg: dict[str, Any], progress: bool
+           ) -> dict[str, tuple[tuple[Any, ...], dict[str, Any]]]:
+    """The (args, kwargs) of each stage's run-folder function under the configuration."""
+    method, fit_opts = infer_options(cfg)
+    ev = stage_options(cfg, "evaluate")
+    truth = ev.pop("truth")
+    refit = {k: v for k, v in fit_opts.items() if k != "seed"}
+    return {
+        "extract": ((paths, run), {**stage_options(cfg, "extract"), "progress": progress}),
+        "sections": ((run,), {**stage_options(cfg, "sections"), "progress": progress}),
+        "infer": ((run, stage_record(cfg, "infer")), {"progress": progress}),
+        # every [evaluate] key (the split, the models compared, folds, curve, ...) as given
+        "evaluate": ((run,), {"truth": truth, **ev, "method": method,
+                              "fit_seed": fit_opts["seed"], "progress": progress, **refit}),
+        "report": ((run,), {**stage_options(cfg, "report"), "progress": False}),
+    }
+
+
+def _recorded(run: Path, name: str) -> Any:
+    """What a skipped stage would have returned: its JSON (the report: its page's path)."""
+    from mergeirl import provenance
+    from mergeirl.io import read_json
+    from mergeirl.runfolder import REPORT_HTML
+
+    if name == "report":
+        return run / REPORT_HTML
+    return read_json(run / provenance.RECORD_FILE[name])
+
+
 def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str, Any] | None = None,
                  *, progress: bool = True) -> dict[str, Any]:
-    """Run every stage on NGSIM ``inputs`` into the run folder ``run``.
+    """Run every stage on NGSIM ``inputs`` into the run folder ``run``, as make would.
 
     ``config`` is a resolved configuration (:func:`mergeirl.config.load_config`; default:
-    the thesis's).  Returns ``{"run", "config", "extract", "sections", "infer", "evaluate",
-    "report", "seconds"}``: each stage's summary and the report's path.
+    the thesis's).  Every stage's options are validated before anything is written.  A
+    stage whose outputs are in the folder unchanged and whose recorded inputs (content
+    hashes) and settings are this call's is skipped (printed as such, see
+    :func:`mergeirl.provenance.up_to_date`); the others run, in order, each atomically.
+    Returns ``{"run", "config", "extract", "sections", "infer", "evaluate", "report",
+    "seconds", "skipped"}``: each stage's summary, the report's path and the stages skipped.
     """
+    from mergeirl import provenance
+
     cfg = config if config is not None else load_config()
     paths = [Path(p) for p in inputs]
     if not paths:
@@ -68,8 +106,8 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
     if run.exists() and not run.is_dir():
         raise InputError(f"{run}: exists and is not a folder")
     method, fit_opts = infer_options(cfg)
-    ev = stage_options(cfg, "evaluate")
-    truth = ev.pop("truth")
+    calls = _calls(paths, run, cfg, progress)
+    truth = calls["evaluate"][1]["truth"]
     if truth is not None and not Path(truth).is_file():
         raise InputError(f"evaluate.truth: {truth}: file not found")
     from mergeirl.evaluate import evaluate_run
@@ -78,34 +116,37 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
     from mergeirl.report import report_run
     from mergeirl.sections import sections_run
 
+    for name, (args, kwargs) in calls.items():
+        provenance.SETTINGS[name](*args, **kwargs)  # every option checked before any write
+
+    functions: dict[str, Callable[..., Any]] = {
+        "extract": extract_run, "sections": sections_run, "infer": infer_run,
+        "evaluate": evaluate_run, "report": report_run}
+    titles = {"infer": f"infer ({fit_opts['model']}, {method})"}
+    describe: dict[str, Callable[[Any], str]] = {
+        "extract": lambda s: f"{s['vehicles']} vehicles, {s['frames']} car-A frames",
+        "sections": lambda s: "bounds " + ", ".join(f"{lo:g}-{hi:g}" for lo, hi in s["bounds"]),
+        "evaluate": _describe_evaluation, "report": str}
+
     run.mkdir(parents=True, exist_ok=True)
     write_config(run / CONFIG_TOML, cfg)
     t0 = time.perf_counter()
-    out: dict[str, Any] = {"run": run, "config": cfg}
-    out["extract"] = _stage(1, "extract", progress,
-                            lambda: extract_run(paths, run, **stage_options(cfg, "extract"),
-                                                progress=progress),
-                            lambda s: f"{s['vehicles']} vehicles, {s['frames']} car-A frames")
-    out["sections"] = _stage(2, "sections", progress,
-                             lambda: sections_run(run, **stage_options(cfg, "sections"),
-                                                  progress=progress),
-                             lambda s: "bounds " + ", ".join(f"{lo:g}-{hi:g}" for lo, hi in s["bounds"]))
-    out["infer"] = _stage(3, f"infer ({fit_opts['model']}, {method})", progress,
-                          lambda: infer_run(run, stage_record(cfg, "infer"),  # type: ignore[arg-type]
-                                            progress=progress))
-    if isinstance(out["infer"], dict) and out["infer"].get("warning"):
-        # the same one line as `mergeirl infer` (not converged, or a degenerate weighting)
-        sys.stderr.write(f"warning: {out['infer']['warning']}\n")
-    refit = {k: v for k, v in fit_opts.items() if k != "seed"}
-    out["evaluate"] = _stage(4, "evaluate", progress,
-                             lambda: evaluate_run(run, truth=truth, fraction=ev["fraction"],
-                                                  seed=ev["seed"], method=method,
-                                                  fit_seed=fit_opts["seed"], progress=progress,
-                                                  **refit),
-                             _describe_evaluation)
-    out["report"] = _stage(5, "report", progress,
-                           lambda: report_run(run, **stage_options(cfg, "report"), progress=False),
-                           str)
+    out: dict[str, Any] = {"run": run, "config": cfg, "skipped": []}
+    for k, name in enumerate(STAGES, start=1):
+        args, kwargs = calls[name]
+        title = titles.get(name, name)
+        if provenance.up_to_date(run, name, *args, **kwargs):
+            _line(progress, f"[{k}/{len(STAGES)}] {title}: up to date (inputs and settings "
+                            f"unchanged), skipped")
+            out[name] = _recorded(run, name)
+            out["skipped"].append(name)
+            continue
+        out[name] = _stage(k, title, progress,
+                           functools.partial(functions[name], *args, **kwargs),
+                           describe.get(name))
+        if name == "infer" and isinstance(out["infer"], dict) and out["infer"].get("warning"):
+            # the same one line as `mergeirl infer` (not converged, or a degenerate weighting)
+            sys.stderr.write(f"warning: {out['infer']['warning']}\n")
     out["seconds"] = time.perf_counter() - t0
     _line(progress, f"done in {out['seconds']:.1f} s: {out['report']}")
     return out
@@ -118,13 +159,21 @@ def _describe_evaluation(e: dict[str, Any]) -> str:
     return f"held-out log-lik per step: {text}"
 
 
+#: what the demo changes in the default configuration: the thesis's model is fitted beside
+#: the structured one (the report compares them), and evaluate's refits and comparison
+#: models draw 150 NUTS draws a chain (posterior means; the main fit keeps its 1,000)
+DEMO_SETTINGS: dict[str, dict[str, Any]] = {"infer": {"beside": "thesis"},
+                                            "evaluate": {"refit_draws": 150}}
+
+
 def demo(run: Path | str | None = None, *, seed: int | None = None, method: str | None = None,
          n_vehicles: int | None = None, config: dict[str, Any] | None = None,
          progress: bool = True) -> Path:
     """Simulate the default data into ``run/data`` and run the whole pipeline; return the
     report's path.  ``run`` defaults to ``runs/demo``; ``seed`` (default 0) seeds the simulation
     and, when given, every stage (else the config's seeds hold); ``method`` overrides the
-    inference method (default: the config's, mcmc)."""
+    inference method (default: the config's, mcmc).  Without ``config`` the defaults hold
+    with :data:`DEMO_SETTINGS`."""
     from mergeirl.config import set_seed
     from mergeirl.simulate import simulate_to_dir
 
@@ -132,6 +181,9 @@ def demo(run: Path | str | None = None, *, seed: int | None = None, method: str 
     if run.exists() and not run.is_dir():
         raise InputError(f"{run}: exists and is not a folder")
     cfg = config if config is not None else load_config()
+    if config is None:
+        for table, values in DEMO_SETTINGS.items():
+            cfg[table].update(values)
     if seed is not None:
         set_seed(cfg, seed)
     if method is not None:

@@ -1,7 +1,8 @@
 """Task sections along the road (thesis Ch. 3) and the road profile of Fig 3.4.
 
-Car A's road, 0-1200 ft, is cut into *atomic sections* ("atoms") of 2.5 ft, each
-holding its per-state action counts ``counts[atom, state, action]`` (:func:`atom_counts`).
+Car A's road, 0-1200 ft (the default road window), is cut into *atomic sections*
+("atoms") of 2.5 ft, each holding its per-state action counts ``counts[atom, state,
+action]`` (:func:`atom_counts`).
 Two methods group the atoms into contiguous task sections:
 
 * :func:`split_merge` -- the thesis's split-and-merge clustering (Sec. 3.1) with the
@@ -14,10 +15,17 @@ Two methods group the atoms into contiguous task sections:
 * :func:`segment` -- a method with no hand-set threshold: the optimal segmentation of the
   atoms by dynamic programming, maximising the multinomial log-likelihood of the action
   given the state in each section, for every number of sections K = 1..max_sections, with
-  K chosen by the data (held-out log-likelihood over vehicle folds, or a BIC penalty).
+  K chosen by the data (held-out log-likelihood over vehicle folds with the
+  one-standard-error rule, :func:`one_se_k`, or a BIC penalty); the stage allows no
+  section shorter than 50 ft.
 
-:func:`road_profile` gives the data of Fig 3.4 and :func:`sections_run` is the run-folder
-stage that writes ``sections.json``.
+The neighbour test's default null (``null="scan"``) re-runs the choice of the cut on
+every draw, so its p-value accounts for split-merge having cut where the data differ most.
+:func:`road_profile` gives the data of Fig 3.4, :func:`change_view` an independent view of
+where behaviour changes (each 50 ft bin's distance from its neighbours, with a
+vehicle-resampling noise band), and :func:`sections_run` is the run-folder stage that
+writes ``sections.json``, on the road window the run was extracted with (0-1200 ft by
+default, extract's ``--road``).
 
 Unseen states (how Eq 3.1 is averaged over states)
 --------------------------------------------------
@@ -49,7 +57,7 @@ where one task's noise spread is below delta and a union across a task bound is 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -57,6 +65,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from mergeirl import provenance
 from mergeirl.errors import InputError
 from mergeirl.options import OptionError, Options, option
 
@@ -65,11 +74,18 @@ ATOM = 2.5  # ft, thesis Sec. 3.1
 EPSILON = 0.2  # split threshold, thesis Sec. 3.1
 DELTA = 0.32  # merge threshold, thesis Sec. 3.1
 MIN_LENGTH_FT = 50.0
-TEST_LEVEL = 0.05  # merge_indistinct: neighbours with a larger p-value are merged
+TEST_LEVEL = 0.01  # merge_indistinct: neighbours with a larger p-value are merged (see there)
 N_DRAWS = 200  # merge_indistinct: null draws per test
 UNSEEN_RULES = ("zero", "drop", "pairs")
+_RULE_CODE = {"drop": 0, "zero": 1, "pairs": 2}  # for the compiled kernels
 CRITERIA = ("heldout", "bic")
 METHODS = ("splitmerge", "segment")
+K_RULES = ("1se", "best")  # segment: how K is taken from the held-out scores
+TEST_NULLS = ("scan", "fixed")  # merge_indistinct: the neighbour test's null
+SCAN_CUTS = 96  # neighbour_test, null="scan": most candidate cuts scanned per pair
+CHANGE_BIN_FT = 50.0  # change_view: bin width in ft
+CHANGE_N_BOOT = 200  # change_view: vehicle-resampling draws per bin
+CHANGE_LEVEL = 0.95  # change_view: quantile of the noise band
 
 ADJUST_RULE = (
     "while more than one section violates length < min_length_ft or support < min_support "
@@ -82,6 +98,28 @@ TEST_RULE = (
     "then, while some pair of neighbouring sections has a p-value above level (test: Eq 3.1 "
     "distance against random splits of the same vehicles, n_draws draws), merge the pair with "
     "the largest p-value; level 0 switches this off")
+
+SCAN_RULE = (
+    "null 'scan': each null draw shifts every vehicle's sequence of (state, action) pairs "
+    "inside the two sections circularly along its own path by a random number of frames, "
+    "then re-chooses the cut where the resampled data differ most: the largest Eq 3.1 "
+    "distance over every candidate cut leaving both sides at least min_length_ft (at most 96, "
+    "evenly spaced, the chosen cut among them); the chosen cut's distance is compared with "
+    "that maximum, so the p-value accounts for the cut having been chosen where the data "
+    "differ most")
+
+K_RULE_TEXT = (
+    "1se: the smallest K whose held-out score is within one standard error of the best K's, "
+    "the standard error of the difference being sqrt(F) times the standard deviation over "
+    "the F vehicle folds of the per-fold score differences (paired by fold)")
+
+
+def _njit(fn):  # numba is a dependency; the fallback keeps the module importable without it
+    try:
+        from numba import njit
+    except ImportError:  # pragma: no cover
+        return fn
+    return njit(cache=True, nogil=True)(fn)
 
 
 # --------------------------------------------------------------------------------------------
@@ -420,32 +458,52 @@ def adjust(clusters: Sequence[tuple[int, int]], counts: np.ndarray, *,
 def neighbour_test(y: Any, state: Any, action: Any, vehicle: Any, n_states: int,
                    n_actions: int, lo: int, mid: int, hi: int, *, n_draws: int = N_DRAWS,
                    seed: int = 0, road: tuple[float, float] = ROAD, atom: float = ATOM,
-                   unseen: str = "drop") -> tuple[float, float]:
+                   unseen: str = "drop", null: str = "scan",
+                   min_length_ft: float = MIN_LENGTH_FT) -> tuple[float, float]:
     """Are sections ``[lo, mid)`` and ``[mid, hi)`` (atoms) told apart by their drivers?
 
-    Test statistic: their Eq 3.1 distance (:func:`section_distance`).  Null hypothesis:
-    splitting the road at ``mid`` separates the actions no more than splitting the same
-    vehicles at random.  Vehicles are the units: a driver may hold an action over many 0.1 s
-    frames, so a frame-level (multinomial) null is far too narrow for real data.  Each of
-    ``n_draws`` null draws deals every vehicle seen in ``[lo, hi)`` to pseudo-section a with
-    probability ``q`` = a's share of the pairs (to b otherwise), with all of its frames there,
-    and takes the distance between the two pseudo-sections.  Returns ``(distance, p)`` with
-    the permutation p-value ``p = (1 + #{null >= distance}) / (n_draws + 1)``.  The draws are
-    seeded by ``(seed, lo, mid, hi)``, so a pair's p-value does not depend on which other
-    pairs were tested first.
+    Test statistic: their Eq 3.1 distance (:func:`section_distance`).  Null hypothesis: one
+    policy holds over ``[lo, hi)``, so splitting the road there separates the actions no
+    more than splitting the same vehicles at random.  Vehicles are the units: a driver may
+    hold an action over many 0.1 s frames, so a frame-level (multinomial) null is far too
+    narrow for real data.  Returns ``(distance, p)`` with the permutation p-value
+    ``p = (1 + #{null >= observed}) / (n_draws + 1)``.  The draws are seeded by ``(seed, lo,
+    mid, hi)``, so a pair's p-value does not depend on which other pairs were tested first.
 
-    What it is worth (``benchmarks/bench_sections.py``, ``neighbour_test_calibration``): on
-    single-policy simulated data the p-values of 16 fixed, arbitrary cuts were above 0.25 in
-    13 and 0.005, 0.05 and 0.065 in the others (the first two at 100 ft, near the road's
-    entry, where the simulator's cars start).  A state-stratified
-    permutation of frames (exact for a policy that draws an action every frame) was tried
-    and rejected: on the same data it called 3 of those 16 cuts significant at 5%, as small
-    departures from a memoryless policy are always significant with half a million frames.
-    The p-value is *not* corrected for the cut having been chosen where the data differ most
-    (as split-merge's are), which makes it too small: on the tests' direct generator
-    single-policy data keep 2-8 such cuts at p <= 0.05.
+    ``null="scan"`` (the default; ``SCAN_RULE``): the cut at ``mid`` was *chosen* by
+    split-merge where the data differ, so the null re-runs that choice.  Each draw shifts
+    every vehicle's sequence of (state, action) pairs in ``[lo, hi)`` circularly along its
+    own path by a random number of frames -- behaviour no longer depends on position, while
+    each driver's habits (held actions), the states it visits and the frames per stretch of
+    road stay as they are -- and takes the largest distance over every candidate cut that
+    leaves both sides at least ``min_length_ft`` (at most ``SCAN_CUTS``, evenly spaced;
+    ``mid`` always among them).  The observed distance at ``mid`` is compared with that
+    maximum: valid whichever way the cut was chosen, calibrated when it was chosen where
+    the distance is largest (the tests check the p-values' spread on single-policy data).
+    It costs about twice the fixed test (docs/sections.md).
+
+    ``null="fixed"`` (the test as it was first written): each draw deals every vehicle to
+    pseudo-section a with probability ``q`` = a's share of the pairs (to b otherwise) and
+    takes the distance between the two pseudo-sections -- meant for a cut chosen before
+    looking at the data, too small a p-value for a chosen one.  Dealing whole vehicles was
+    rejected for the scan: a short side then holds a few whole vehicles (few states, many
+    frames each) where the data hold a few frames of every vehicle, so its distances are
+    smaller than the data's and single-policy data gave p <= 0.05 at 30% of chosen cuts.
+
+    What the fixed null is worth (``benchmarks/bench_sections.py``,
+    ``neighbour_test_calibration``): on single-policy simulated data the p-values of 16
+    fixed, arbitrary cuts were above 0.25 in 13 and 0.005, 0.05 and 0.065 in the others (the
+    first two at 100 ft, near the road's entry, where the simulator's cars start).  A
+    state-stratified permutation of frames (exact for a policy that draws an action every
+    frame) was tried and rejected: on the same data it called 3 of those 16 cuts
+    significant at 5%, as small departures from a memoryless policy are always significant
+    with half a million frames.  Not corrected for the cut having been chosen, its p-values
+    are too small for split-merge's cuts: on the tests' direct generator single-policy data
+    kept 2-8 such cuts at p <= 0.05 (the reason for the scan null).
     """
     _check_unseen(unseen)
+    if null not in TEST_NULLS:
+        raise InputError(f"null: must be one of {list(TEST_NULLS)}, got {null!r}")
     at = atom_index(y, road=road, atom=atom)
     m = (at >= lo) & (at < hi)
     sa = (np.asarray(state)[m].astype(np.int64) * n_actions + np.asarray(action)[m])
@@ -458,6 +516,10 @@ def neighbour_test(y: Any, state: Any, action: Any, vehicle: Any, n_states: int,
     d = section_distance(ca, cb, unseen=unseen)
     if math.isnan(d):  # no state seen on both sides (or no frames): nothing to test
         return d, 1.0
+    if null == "scan":
+        return d, _scan_p(np.asarray(y, dtype=np.float64)[m], at[m], sa, veh, n_states,
+                          n_actions, lo, mid, hi, d, n_draws=n_draws, seed=seed, unseen=unseen,
+                          min_atoms=max(1, math.ceil(min_length_ft / atom - 1e-9)))
     q = ca.sum() / (ca.sum() + cb.sum())
     rng = np.random.default_rng([seed, lo, mid, hi])
     n_veh = int(veh.max()) + 1
@@ -471,16 +533,133 @@ def neighbour_test(y: Any, state: Any, action: Any, vehicle: Any, n_states: int,
     return d, (1 + exceed) / (n_draws + 1)
 
 
+@_njit
+def _shifted_counts(first: np.ndarray, length: np.ndarray, shift: np.ndarray,
+                    piece: np.ndarray, cell: np.ndarray,
+                    out: np.ndarray) -> None:  # pragma: no cover
+    """``out[piece, cell]`` counts after shifting each vehicle's cells circularly by
+    ``shift`` frames along its frames ``first[v] .. first[v] + length[v] - 1``."""
+    out[:] = 0
+    for v in range(first.size):
+        f, n, k = first[v], length[v], shift[v]
+        for j in range(n):
+            src = j + k
+            if src >= n:
+                src -= n
+            out[piece[f + j], cell[f + src]] += 1
+
+
+@_njit
+def _cut_distances(part: np.ndarray, n_actions: int, rule: int) -> np.ndarray:  # pragma: no cover
+    """Eq 3.1 averaged over states (:func:`section_distance`) at each cut between pieces:
+    cut j has pieces 0..j on its left and the rest on its right; ``part`` (pieces, S * A)
+    counts.  ``rule``: 0 drop, 1 zero (mean over the S states of ``part``), 2 pairs."""
+    P, C = part.shape
+    S = C // n_actions
+    total = np.zeros(C)
+    for q in range(P):
+        for c in range(C):
+            total[c] += part[q, c]
+    left = np.zeros(C)
+    out = np.full(P - 1, np.nan)
+    for j in range(P - 1):
+        for c in range(C):
+            left[c] += part[j, c]
+        hs = 0.0
+        ws = 0.0
+        k = 0
+        for s in range(S):
+            nl = 0.0
+            nr = 0.0
+            for a in range(n_actions):
+                nl += left[s * n_actions + a]
+                nr += total[s * n_actions + a] - left[s * n_actions + a]
+            if nl <= 0.0 or nr <= 0.0:
+                continue
+            bc = 0.0
+            for a in range(n_actions):
+                x = left[s * n_actions + a]
+                bc += math.sqrt(x * (total[s * n_actions + a] - x))
+            h = math.sqrt(max(1.0 - bc / math.sqrt(nl * nr), 0.0))
+            w = min(nl, nr) if rule == 2 else 1.0
+            hs += h * w
+            ws += w
+            k += 1
+        if rule == 1:
+            out[j] = hs / S
+        elif ws > 0:
+            out[j] = hs / ws
+    return out
+
+
+def _scan_p(y: np.ndarray, atoms: np.ndarray, cells: np.ndarray, veh: np.ndarray,
+            n_states: int, n_actions: int, lo: int, mid: int, hi: int, d_obs: float, *,
+            n_draws: int, seed: int, unseen: str, min_atoms: int) -> float:
+    """The p-value of :func:`neighbour_test`'s ``null="scan"`` (see there) for the frames of
+    atoms ``[lo, hi)``: their positions, atoms, state-action cells and vehicle indices."""
+    cuts = np.arange(lo + min_atoms, hi - min_atoms + 1)
+    if cuts.size > SCAN_CUTS:
+        cuts = cuts[np.unique(np.linspace(0, cuts.size - 1, SCAN_CUTS).round().astype(np.int64))]
+    cuts = np.union1d(cuts, [mid])
+    # a piece of road between two candidate cuts is the smallest unit the scan needs
+    piece = np.searchsorted(cuts, atoms, side="right")
+    rng = np.random.default_rng([seed, lo, mid, hi, 1])  # not the fixed null's stream
+    exceed = 0
+    for part, scale in _shifted_draws(y, veh, cells, piece, cuts.size + 1, n_states, n_actions,
+                                      n_draws, rng, unseen):
+        null = _cut_distances(part, n_actions, _RULE_CODE[unseen]) * scale
+        # the cut re-chosen where these data differ most
+        exceed += bool(np.all(np.isnan(null)) or np.nanmax(null) >= d_obs)
+    return (1 + exceed) / (n_draws + 1)
+
+
+def _shifted_draws(y: np.ndarray, veh: np.ndarray, cells: np.ndarray, piece: np.ndarray,
+                   n_pieces: int, n_states: int, n_actions: int, n_draws: int,
+                   rng: np.random.Generator, unseen: str) -> Iterator[tuple[np.ndarray, float]]:
+    """The vehicle-resampling null of the scan test and the change view: ``n_draws`` times,
+    shift each vehicle's sequence of (state, action) cells circularly along its own path
+    (its frames ordered by ``y``) by a random number of frames, and yield the counts
+    ``(n_pieces, cells)`` per piece of road (``piece``: each frame's, 0..n_pieces-1) with the
+    factor that turns a distance over the visited states into one over all S states
+    (``unseen="zero"``'s mean runs over all S; 1 otherwise).
+
+    Behaviour then no longer depends on position, while each driver's habits (an action
+    held over many frames), the states it visits and the frames per piece of road stay as
+    they are.  Cells are those of the visited states only, so a draw costs the frames.
+    """
+    states, s_loc = np.unique(cells // n_actions, return_inverse=True)
+    n_cells = states.size * n_actions
+    cell = s_loc.ravel() * n_actions + cells % n_actions
+    scale = states.size / n_states if unseen == "zero" else 1.0
+    order = np.lexsort((y, veh))
+    vs, cell_s = veh[order], cell[order].astype(np.int64)
+    piece_s = np.asarray(piece)[order].astype(np.int64)
+    first = np.flatnonzero(np.concatenate([[True], vs[1:] != vs[:-1]]))
+    length = np.diff(np.concatenate([first, [vs.size]]))
+    part = np.zeros((n_pieces, n_cells), np.int64)
+    for _ in range(n_draws):
+        shift = (rng.random(length.size) * length).astype(np.int64)
+        _shifted_counts(first, length, shift, piece_s, cell_s, part)
+        yield part, scale
+
+
 def merge_indistinct(clusters: Sequence[tuple[int, int]], y: Any, state: Any, action: Any,
                      vehicle: Any, n_states: int, n_actions: int, *, level: float = TEST_LEVEL,
                      n_draws: int = N_DRAWS, seed: int = 0, road: tuple[float, float] = ROAD,
-                     atom: float = ATOM, unseen: str = "drop"
+                     atom: float = ATOM, unseen: str = "drop", null: str = "scan",
+                     min_length_ft: float = MIN_LENGTH_FT
                      ) -> tuple[list[tuple[int, int]], list[float]]:
     """Merge neighbouring sections that the data cannot tell apart (the last adjustment step).
 
     While some pair of neighbours has a :func:`neighbour_test` p-value above ``level``,
     merge the pair with the largest p-value (ties: the smaller distance, then the leftmost)
     and test the new section against its neighbours.  ``level=0`` switches the step off.
+    The default level is 0.01, not 0.05: a run tests several pairs in turn (each merge makes
+    new ones), and with the scan null's p-values calibrated a per-pair 0.05 kept a cut
+    inside one policy in 2 of 20 simulated runs (docs/sections.md); the true bounds' p-values
+    were 0.005, the smallest that 200 draws give.
+    ``null`` is the test's null (``"scan"``: the cut re-chosen on every null draw among the
+    cuts leaving both sides at least ``min_length_ft``; ``"fixed"``: the cut taken as given).
     Returns the sections and, for each remaining inner bound, its p-value (NaN when the
     step is off).  Why: a 2.5 ft atom holds a few frames per state, so a section with one
     policy has a noise spread near delta = 0.32 and split-merge can leave a cut inside it;
@@ -500,7 +679,7 @@ def merge_indistinct(clusters: Sequence[tuple[int, int]], y: Any, state: Any, ac
         if key not in cache:
             cache[key] = neighbour_test(y, state, action, vehicle, n_states, n_actions, *key,
                                         n_draws=n_draws, seed=seed, road=road, atom=atom,
-                                        unseen=unseen)
+                                        unseen=unseen, null=null, min_length_ft=min_length_ft)
         return cache[key]
 
     while len(cl) > 1:
@@ -519,14 +698,6 @@ def _nan_to(x: float, v: float) -> float:
 # --------------------------------------------------------------------------------------------
 # optimal segmentation by dynamic programming (no hand-set threshold)
 # --------------------------------------------------------------------------------------------
-
-def _njit(fn):  # numba is a dependency; the fallback keeps the module importable without it
-    try:
-        from numba import njit
-    except ImportError:  # pragma: no cover
-        return fn
-    return njit(cache=True, nogil=True)(fn)
-
 
 @_njit
 def _heldout_scores(cptr: np.ndarray, cidx: np.ndarray, cval: np.ndarray, sptr: np.ndarray,
@@ -724,8 +895,11 @@ class Segmentation:
 
     ``scores[k]`` is the criterion of the best k-section segmentation (held-out
     log-likelihood in nats summed over folds, or the BIC-penalised log-likelihood);
-    ``loglik[k]`` its in-sample log-likelihood at the sections' MLE; ``k`` the number of
-    sections with the best score (the smallest such k on a tie).
+    ``loglik[k]`` its in-sample log-likelihood at the sections' MLE; ``best_k`` the number
+    of sections with the best score (the smallest such k on a tie) and ``k`` the number
+    taken (``rule``: ``"1se"``, the smallest k within one standard error of ``best_k``, or
+    ``"best"``).  Held-out only: ``fold_scores[k]`` the score of each fold, ``se[k]`` the
+    standard error of ``scores[k] - scores[best_k]`` (paired by fold; 0 for ``best_k``).
     """
 
     k: int
@@ -735,6 +909,10 @@ class Segmentation:
     cuts_by_k: dict[int, list[tuple[int, int]]]
     bounds_by_k: dict[int, list[list[float]]]
     config: dict[str, Any] = field(default_factory=dict)
+    best_k: int = 0
+    rule: str = "best"
+    se: dict[int, float] = field(default_factory=dict)
+    fold_scores: dict[int, list[float]] = field(default_factory=dict)
 
     @property
     def cuts(self) -> list[tuple[int, int]]:
@@ -745,10 +923,46 @@ class Segmentation:
         return self.bounds_by_k[self.k]
 
 
+def fold_scores(folds: np.ndarray, clusters: Sequence[tuple[int, int]], *,
+                alpha: float = 0.5) -> np.ndarray:
+    """Held-out score of each fold (F,) for one segmentation: fold f's actions scored by
+    each section's policy ``(t_sa + alpha) / (t_s + A alpha)`` from the other folds' counts
+    ``t``.  Their sum is :func:`segment`'s held-out score of ``clusters``."""
+    fo = np.asarray(folds, dtype=np.float64)
+    A = fo.shape[-1]
+    out = np.zeros(fo.shape[0])
+    for lo, hi in clusters:
+        m = fo[:, lo:hi].sum(1)  # (F, S, A)
+        t = m.sum(0)[None] - m
+        ms, ts = m.sum(-1), t.sum(-1)
+        out += np.where(m > 0, m * np.log(t + alpha), 0.0).sum((1, 2))
+        out -= np.where(ms > 0, ms * np.log(ts + A * alpha), 0.0).sum(1)
+    return out
+
+
+def one_se_k(scores: dict[int, float], folds_by_k: dict[int, Any]) -> tuple[int, int, dict[int, float]]:
+    """The one-standard-error rule over held-out fold scores: ``(k, best_k, se)``.
+
+    ``best_k`` has the largest total score (the smallest k on a tie); ``se[k]`` is the
+    standard error of ``scores[k] - scores[best_k]``: ``sqrt(F)`` times the standard
+    deviation (ddof 1) over the F folds of the per-fold differences (``K_RULE_TEXT``).
+    Paired by fold because fold totals differ by the folds' sizes far more than K changes
+    them.  ``k`` is the smallest k with ``scores[k] >= scores[best_k] - se[k]``.
+    """
+    best = min(scores, key=lambda k: (-round(scores[k], 9), k))
+    ref = np.asarray(folds_by_k[best], dtype=np.float64)
+    se: dict[int, float] = {}
+    for k in scores:
+        diff = np.asarray(folds_by_k[k], dtype=np.float64) - ref
+        se[k] = float(math.sqrt(diff.size) * diff.std(ddof=1)) if diff.size > 1 else 0.0
+    k = min(kk for kk in scores if scores[kk] >= scores[best] - se[kk] - 1e-9)
+    return k, best, se
+
+
 def segment(counts: np.ndarray, *, max_sections: int = 8, criterion: str = "heldout",
             folds: np.ndarray | None = None, n_folds: int = 5, alpha: float = 0.5,
             min_atoms: int = 1, seed: int = 0, road: tuple[float, float] = ROAD,
-            atom: float = ATOM) -> Segmentation:
+            atom: float = ATOM, rule: str = "1se") -> Segmentation:
     """Optimal contiguous segmentation of the atoms for every K = 1..max_sections.
 
     Each section has its own policy (a multinomial action distribution per state).  The
@@ -767,9 +981,14 @@ def segment(counts: np.ndarray, *, max_sections: int = 8, criterion: str = "held
       correlated, so BIC tends to keep spurious sections on long trajectories; prefer
       ``heldout``.
 
-    The number of sections is the K with the best score; ``scores`` reports every K.
-    ``min_atoms`` is the shortest section allowed (1 = no constraint).
+    The number of sections (held-out): ``rule="1se"`` (default) takes the smallest K whose
+    score is within one standard error of the best K's (:func:`one_se_k`: a K that beats a
+    smaller one by less than the folds disagree is noise), ``rule="best"`` the best K.
+    BIC takes the best K.  ``scores`` reports every K.  ``min_atoms`` is the shortest
+    section allowed (1 = no constraint; the stage's default is 50 ft).
     """
+    if rule not in K_RULES:
+        raise InputError(f"rule: must be one of {list(K_RULES)}, got {rule!r}")
     if criterion not in CRITERIA:
         raise InputError(f"criterion: must be one of {list(CRITERIA)}, got {criterion!r}")
     if max_sections < 1:
@@ -814,17 +1033,38 @@ def segment(counts: np.ndarray, *, max_sections: int = 8, criterion: str = "held
         n_f = 0
     totals, cuts = _dp(score, max_k)
     k_best = min(totals, key=lambda k: (-round(totals[k], 9), k))
+    k_taken, used = k_best, "best"
+    se: dict[int, float] = {}
+    per_fold: dict[int, list[float]] = {}
+    if criterion == "heldout":
+        per_fold = {k: fold_scores(fo, cl, alpha=alpha).tolist() for k, cl in cuts.items()}
+        k_1se, _, se = one_se_k(totals, per_fold)
+        if rule == "1se":
+            k_taken, used = k_1se, "1se"
     return Segmentation(
-        k=k_best, criterion=criterion, scores=totals,
+        k=k_taken, criterion=criterion, scores=totals,
         loglik={k: loglik(c, cl) for k, cl in cuts.items()},
         cuts_by_k=cuts, bounds_by_k={k: atoms_to_ft(cl, road=road, atom=atom) for k, cl in cuts.items()},
         config={"criterion": criterion, "max_sections": max_sections, "alpha": alpha,
-                "n_folds": n_f, "min_atoms": min_atoms, "seed": seed, "n_pairs": total})
+                "n_folds": n_f, "min_atoms": min_atoms, "seed": seed, "n_pairs": total,
+                "rule": used},
+        best_k=k_best, rule=used, se=se, fold_scores=per_fold)
 
 
 # --------------------------------------------------------------------------------------------
 # road profile (Fig 3.4)
 # --------------------------------------------------------------------------------------------
+
+def _bins(road: tuple[float, float], bin_ft: float) -> np.ndarray:
+    """Bin edges ``road[0] + k bin_ft``, the last one cut at ``road[1]``."""
+    lo, hi = float(road[0]), float(road[1])
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise InputError(f"road: must be two finite numbers lo < hi, got {list(road)}")
+    if not (math.isfinite(bin_ft) and bin_ft > 0):
+        raise InputError(f"bin_ft: must be a positive length in ft, got {bin_ft}")
+    n = int(math.ceil((hi - lo) / bin_ft - 1e-9))
+    return np.minimum(lo + bin_ft * np.arange(n + 1), hi)
+
 
 def road_profile(y: Any, vel: Any, accel: Any, *, road: tuple[float, float] = ROAD,
                  bin_ft: float = 10.0) -> pd.DataFrame:
@@ -835,13 +1075,8 @@ def road_profile(y: Any, vel: Any, accel: Any, *, road: tuple[float, float] = RO
     NaN in a bin without frames, and ``frames`` (frames in the bin).  NaN values are left
     out of their column's mean.
     """
-    lo, hi = float(road[0]), float(road[1])
-    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
-        raise InputError(f"road: must be two finite numbers lo < hi, got {list(road)}")
-    if not (math.isfinite(bin_ft) and bin_ft > 0):
-        raise InputError(f"bin_ft: must be a positive length in ft, got {bin_ft}")
-    n = int(math.ceil((hi - lo) / bin_ft - 1e-9))
-    edges = np.minimum(lo + bin_ft * np.arange(n + 1), hi)
+    edges = _bins(road, bin_ft)
+    lo, hi, n = edges[0], edges[-1], edges.size - 1
     y = np.asarray(y, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         keep = (y >= lo) & (y < hi)
@@ -855,6 +1090,76 @@ def road_profile(y: Any, vel: Any, accel: Any, *, road: tuple[float, float] = RO
         out[name] = np.divide(num, den, out=np.full(n, np.nan), where=den > 0)
     out["frames"] = np.bincount(k, minlength=n).astype(np.int64)
     return pd.DataFrame(out)
+
+
+# --------------------------------------------------------------------------------------------
+# the change view: where does behaviour change, independently of any section finder
+# --------------------------------------------------------------------------------------------
+
+def change_view(y: Any, state: Any, action: Any, vehicle: Any, n_states: int, n_actions: int,
+                *, road: tuple[float, float] = ROAD, bin_ft: float = CHANGE_BIN_FT,
+                n_boot: int = CHANGE_N_BOOT, seed: int = 0, level: float = CHANGE_LEVEL,
+                unseen: str = "pairs") -> dict[str, np.ndarray]:
+    """Where behaviour changes along the road, seen without any section finder.
+
+    The road is cut into bins of ``bin_ft`` (the last one cut at ``road[1]``).  For each bin,
+    ``distance`` is the Eq 3.1 distance averaged over states (:func:`section_distance`) of
+    its per-state action distribution from that of its neighbours pooled (the bins either
+    side; one at the ends of the road), with ``unseen="pairs"`` (each shared state weighted
+    by the smaller of its two counts: a 50 ft bin sees many states a few times, and the
+    unweighted mean is mostly their noise).  ``band`` is the ``level`` quantile of the same
+    distance under vehicle resampling within the pooled pair (the bin and its neighbours):
+    each of ``n_boot`` draws shifts every vehicle's (state, action) sequence there
+    circularly along its own path (the scan null of :func:`neighbour_test`), so behaviour
+    no longer depends on position while each driver's habits and the frames per bin stay.
+    A distance above its band is a change that vehicle-to-vehicle noise does not explain
+    (with 24 bins and ``level`` 0.95, about one bin in a profile without any change).
+    Draws are seeded by ``(seed, bin)``.
+
+    Returns arrays over bins: ``y`` (centre, ft), ``lo``, ``hi``, ``distance``, ``band``
+    (NaN where a bin or its neighbours have no state in common) and ``pairs`` (state-action
+    pairs in the bin).
+    """
+    _check_unseen(unseen)
+    if n_boot < 1:
+        raise InputError(f"n_boot: must be at least 1, got {n_boot}")
+    if not 0.0 < level < 1.0:
+        raise InputError(f"level: must be in (0, 1), got {level}")
+    edges = _bins(road, bin_ft)
+    nb = edges.size - 1
+    y = np.asarray(y, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = (y >= edges[0]) & (y < edges[-1])
+    y_in = y[keep]
+    k = np.minimum(((y_in - edges[0]) // bin_ft).astype(np.int64), nb - 1)
+    sa = np.asarray(state)[keep].astype(np.int64) * n_actions + np.asarray(action)[keep]
+    veh = pd.factorize(np.asarray(vehicle)[keep])[0]
+    size = n_states * n_actions
+    dist = np.full(nb, np.nan)
+    band = np.full(nb, np.nan)
+    for b in range(nb):
+        win = (k >= b - 1) & (k <= b + 1)
+        here = k[win] == b
+        if not here.any() or here.all():
+            continue
+        c_here = np.bincount(sa[win][here], minlength=size)
+        c_nbr = np.bincount(sa[win][~here], minlength=size)
+        d = section_distance(c_here.reshape(n_states, n_actions),
+                             c_nbr.reshape(n_states, n_actions), unseen=unseen)
+        if math.isnan(d):
+            continue
+        dist[b] = d
+        rng = np.random.default_rng([seed, b])
+        null = np.array([
+            _cut_distances(part, n_actions, _RULE_CODE[unseen])[0] * scale
+            for part, scale in _shifted_draws(y_in[win], veh[win], sa[win], here, 2, n_states,
+                                              n_actions, n_boot, rng, unseen)])
+        null = null[~np.isnan(null)]
+        if null.size:
+            band[b] = float(np.quantile(null, level))
+    return {"y": (edges[:-1] + edges[1:]) / 2, "lo": edges[:-1], "hi": edges[1:],
+            "distance": dist, "band": band,
+            "pairs": np.bincount(k, minlength=nb).astype(np.int64)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -874,7 +1179,7 @@ class SectionsOptions(Options):
     method: str = option("splitmerge", choices=METHODS,
                          help="thesis split-merge clustering or optimal segmentation")
     atom: float = option(ATOM, gt=0, cli=False,
-                         help="length of an atomic section in ft (must tile the road 0-1200 ft)")
+                         help="length of an atomic section in ft (must tile the road window)")
     epsilon: float = option(EPSILON, gt=0, help="split-merge: split threshold")
     delta: float = option(DELTA, gt=0, help="split-merge: merge threshold")
     min_length_ft: float = option(MIN_LENGTH_FT, ge=0, flag="--min-length", metavar="FT",
@@ -887,6 +1192,9 @@ class SectionsOptions(Options):
                                     "vehicle-resampling test p-value is above P (0: off)")
     n_draws: int = option(N_DRAWS, ge=1, flag="--draws", metavar="B",
                           help="split-merge adjustment: null draws per test")
+    test_null: str = option("scan", choices=TEST_NULLS,
+                            help="split-merge adjustment: the test's null re-chooses the cut "
+                                 "on every draw (scan) or takes it as given (fixed)")
     into: str = option("closest", choices=INTO_RULES, cli=False,
                        help="split-merge adjustment: merge a violating section into the "
                             "closer neighbour or always the previous one")
@@ -901,10 +1209,19 @@ class SectionsOptions(Options):
                           help="segment: vehicle folds for the held-out score")
     alpha: float = option(0.5, gt=0, cli=False,
                           help="segment: Dirichlet pseudo-count of the held-out score")
-    segment_min_length_ft: float = option(0.0, ge=0, flag="--segment-min-length", metavar="FT",
+    segment_min_length_ft: float = option(MIN_LENGTH_FT, ge=0, flag="--segment-min-length",
+                                          metavar="FT",
                                           help="segment: shortest section allowed in ft "
                                                "(0: no constraint)")
+    k_rule: str = option("1se", choices=K_RULES,
+                         help="segment: the smallest K within one fold standard error of the "
+                              "best held-out score (1se) or the best K")
     bin_ft: float = option(10.0, gt=0, cli=False, help="bin width in ft of the road profile")
+    change_bin_ft: float = option(CHANGE_BIN_FT, gt=0, cli=False,
+                                  help="bin width in ft of the change view")
+    change_draws: int = option(CHANGE_N_BOOT, ge=0, cli=False,
+                               help="vehicle-resampling draws per bin of the change view "
+                                    "(0: no change view)")
     seed: int = option(0, ge=0, help="seed of the fold assignment and the neighbour test")
 
     def check(self) -> None:
@@ -919,8 +1236,9 @@ def _support(counts: np.ndarray, clusters: Sequence[tuple[int, int]]) -> list[in
     return [int(per_atom[lo:hi].sum()) for lo, hi in clusters]
 
 
+@provenance.stage("sections", SectionsOptions)
 def sections_run(run: Path | str, *, options: SectionsOptions | None = None,
-                 road: tuple[float, float] = ROAD, progress: bool = False,
+                 road: tuple[float, float] | None = None, progress: bool = False,
                  **overrides: Any) -> dict[str, Any]:
     """Find the task sections of a run folder and write ``sections.json`` (atomically).
 
@@ -932,21 +1250,30 @@ def sections_run(run: Path | str, *, options: SectionsOptions | None = None,
     (``raw_bounds`` = Table 3.1 analogue, ``bounds`` = Table 3.2 analogue).
     ``method="segment"``: :func:`segment` with folds of whole vehicles (seeded); ``bounds``
     = ``raw_bounds`` = the best K, and ``bounds_by_k`` holds the best bounds for every K;
-    ``segment_min_length_ft`` (default 0: none) is the shortest section it may use.
-    Returns the dict written: ``method``, ``bounds``, ``raw_bounds`` (ft, tiling ``road``),
-    ``support``/``raw_support`` (state-action pairs per section), ``scores``,
-    ``road_profile`` (Fig 3.4 data), ``config`` and, for ``segment``, ``bounds_by_k`` and
-    ``loglik_by_k`` (keys "1", "2", ...).
+    ``segment_min_length_ft`` (default 50 ft) is the shortest section it may use and
+    ``k_rule`` how K is taken.  ``road`` (default: the window the run was extracted with,
+    :func:`mergeirl.runfolder.load_road`; the thesis's 0-1200 ft) is the stretch the
+    sections tile.  Returns the dict written: ``method``, ``bounds``, ``raw_bounds`` (ft,
+    tiling ``road``), ``support``/``raw_support`` (state-action pairs per section),
+    ``scores``, ``road_profile`` (Fig 3.4 data), ``change_view`` (:func:`change_view`; null
+    with ``change_draws`` 0), ``config`` and, for ``segment``, ``bounds_by_k``,
+    ``loglik_by_k``, ``se_by_k``, ``fold_scores_by_k`` (keys "1", "2", ...) and ``best_k``.
     """
     from tqdm import tqdm
 
     from mergeirl.io import write_json
-    from mergeirl.runfolder import SECTIONS_JSON, TRAJECTORIES, load_mdp, load_trajectories
+    from mergeirl.runfolder import (
+        SECTIONS_JSON,
+        TRAJECTORIES,
+        load_mdp,
+        load_road,
+        load_trajectories,
+    )
 
     opts = SectionsOptions.make(overrides, label=str, base=options or SectionsOptions())
-    road = (float(road[0]), float(road[1]))
-    n_atoms_of(road, opts.atom)
     run = Path(run)
+    road = load_road(run) if road is None else (float(road[0]), float(road[1]))
+    n_atoms_of(road, opts.atom)
     traj = load_trajectories(run)
     ss = load_mdp(run).statespace
     S, A = ss.n_states, ss.n_actions
@@ -957,18 +1284,38 @@ def sections_run(run: Path | str, *, options: SectionsOptions | None = None,
         counts = atom_counts(y, state, action, S, A, road=road, atom=opts.atom)
     except ValueError as exc:
         raise InputError(f"{run / TRAJECTORIES}: {exc}") from None
-    with tqdm(total=2, desc="sections", unit="step", disable=not progress) as bar:
+    if counts.sum() == 0:
+        raise InputError(f"{run / TRAJECTORIES}: no car-A frames inside the road window "
+                         f"{list(road)} ft")
+    with tqdm(total=3, desc="sections", unit="step", disable=not progress) as bar:
         out, config = _find_sections(counts, traj, opts, road)
         bar.update()
         prof = road_profile(y, traj["vel"].to_numpy(np.float64),
                             traj["accel"].to_numpy(np.float64), road=road, bin_ft=opts.bin_ft)
         bar.update()
-    out["road_profile"] = {c: [None if (isinstance(v, float) and math.isnan(v)) else v
-                               for v in prof[c].tolist()] for c in ("y", "vel", "accel", "frames")}
+        view = None
+        if opts.change_draws > 0:
+            view = change_view(y, state, action, traj["vehicle"].to_numpy(), S, A, road=road,
+                               bin_ft=opts.change_bin_ft, n_boot=opts.change_draws,
+                               seed=opts.seed, unseen=opts.unseen)
+        bar.update()
+    out["road_profile"] = {c: _nulls(prof[c].tolist()) for c in ("y", "vel", "accel", "frames")}
+    out["change_view"] = None if view is None else {
+        "y": view["y"].tolist(), "distance": _nulls(view["distance"].tolist()),
+        "band": _nulls(view["band"].tolist()), "pairs": view["pairs"].tolist(),
+        "bin_ft": opts.change_bin_ft, "level": CHANGE_LEVEL, "n_boot": opts.change_draws,
+        "seed": opts.seed}
     config["road_profile_bin_ft"] = opts.bin_ft
+    config["change_view"] = {"bin_ft": opts.change_bin_ft, "n_boot": opts.change_draws,
+                             "level": CHANGE_LEVEL}
     out["config"] = config
     write_json(run / SECTIONS_JSON, out)
     return out
+
+
+def _nulls(values: list[Any]) -> list[Any]:
+    """NaN -> None (JSON has no NaN)."""
+    return [None if (isinstance(v, float) and math.isnan(v)) else v for v in values]
 
 
 def recorded_options(config: dict[str, Any]) -> SectionsOptions:
@@ -978,7 +1325,8 @@ def recorded_options(config: dict[str, Any]) -> SectionsOptions:
     file does not record takes the record's default, except the neighbour test, which files
     written before it existed did not run (``test_level`` 0).  The split-merge adjustment's
     settings are read from its ``adjust`` sub-table; a segmentation's ``min_length_ft`` is
-    its ``segment_min_length_ft``.
+    its ``segment_min_length_ft``.  Files written before the one-standard-error rule, the
+    50 ft default minimum and the scan null took the best K, no minimum and the fixed null.
     """
     method = config.get("method")
     if method not in METHODS:
@@ -988,6 +1336,7 @@ def recorded_options(config: dict[str, Any]) -> SectionsOptions:
               if k in known and v is not None and not isinstance(v, dict | list)}
     if method == "segment":
         values["segment_min_length_ft"] = values.pop("min_length_ft", 0.0)
+        values.setdefault("k_rule", "best")
     else:
         values.pop("min_length_ft", None)
         adj = config.get("adjust") or {}
@@ -997,6 +1346,7 @@ def recorded_options(config: dict[str, Any]) -> SectionsOptions:
         values["test_level"] = test.get("level", 0.0)
         if test.get("n_draws") is not None:
             values["n_draws"] = test["n_draws"]
+        values["test_null"] = test.get("null", "fixed")
     return SectionsOptions.make(values, label=lambda name: f"sections config: {name}")
 
 
@@ -1032,6 +1382,7 @@ def _find_sections(counts: np.ndarray, traj: pd.DataFrame, opts: SectionsOptions
     test_level, n_draws = opts.test_level, opts.n_draws
     max_sections, criterion, n_folds = opts.max_sections, opts.criterion, opts.n_folds
     alpha, segment_min_length_ft = opts.alpha, opts.segment_min_length_ft
+    test_null, k_rule = opts.test_null, opts.k_rule
     S, A = counts.shape[1:]
     y = traj["y"].to_numpy(np.float64)
     state = traj["state"].to_numpy()
@@ -1051,7 +1402,8 @@ def _find_sections(counts: np.ndarray, traj: pd.DataFrame, opts: SectionsOptions
                        into=into, unseen=unseen)
         adj, p_next = merge_indistinct(short, y, state, action, traj["vehicle"].to_numpy(), S, A,
                                        level=test_level, n_draws=n_draws, seed=seed, road=road,
-                                       atom=atom, unseen=unseen)
+                                       atom=atom, unseen=unseen, null=test_null,
+                                       min_length_ft=min_length_ft)
         rounds = [{"round": t["round"], "n_after_split": t["n_after_split"],
                    "cuts_after_split": [road[0] + i * atom for i in t["cuts_after_split"]],
                    "cuts_after_merge": [road[0] + i * atom for i in t["cuts_after_merge"]],
@@ -1069,22 +1421,28 @@ def _find_sections(counts: np.ndarray, traj: pd.DataFrame, opts: SectionsOptions
                       adjust={"rule": ADJUST_RULE, "min_length_ft": min_length_ft,
                               "min_support": ms, "into": into,
                               "test": {"rule": TEST_RULE, "level": test_level,
-                                       "n_draws": n_draws, "seed": seed}})
+                                       "n_draws": n_draws, "seed": seed, "null": test_null,
+                                       "null_rule": SCAN_RULE if test_null == "scan" else None}})
     else:
         folds = fold_counts(y, state, action, traj["vehicle"].to_numpy(), S, A,
                             n_folds=n_folds, seed=seed, road=road, atom=atom)
         min_atoms = max(1, math.ceil(segment_min_length_ft / atom - 1e-9))
         seg = segment(counts, max_sections=max_sections, criterion=criterion, folds=folds,
-                      alpha=alpha, min_atoms=min_atoms, seed=seed, road=road, atom=atom)
+                      alpha=alpha, min_atoms=min_atoms, seed=seed, road=road, atom=atom,
+                      rule=k_rule)
         out.update(bounds=seg.bounds, raw_bounds=seg.bounds, support=_support(counts, seg.cuts),
                    raw_support=_support(counts, seg.cuts),
                    scores={str(k): v for k, v in seg.scores.items()},
                    bounds_by_k={str(k): v for k, v in seg.bounds_by_k.items()},
-                   loglik_by_k={str(k): v for k, v in seg.loglik.items()})
+                   loglik_by_k={str(k): v for k, v in seg.loglik.items()},
+                   se_by_k={str(k): v for k, v in seg.se.items()} or None,
+                   fold_scores_by_k={str(k): v for k, v in seg.fold_scores.items()} or None,
+                   best_k=seg.best_k)
         heldout = criterion == "heldout"
         config.update(criterion=criterion, max_sections=max_sections,
                       n_folds=n_folds if heldout else None,
                       folds="whole vehicles, shuffled with seed, dealt round-robin" if heldout else None,
                       alpha=alpha, min_length_ft=min_atoms * atom if min_atoms > 1 else 0.0,
-                      k=seg.k)
+                      k=seg.k, k_rule=seg.rule,
+                      k_rule_text=K_RULE_TEXT if seg.rule == "1se" else None)
     return out, config

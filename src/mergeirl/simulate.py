@@ -11,7 +11,9 @@ cars are recorded while y < 1600 ft and simulated (unrecorded) on to 2400 ft.
   policy of the section holding its position, ``a ~ pi_m(. | s)`` with s the discrete
   state of (gap, relvel), and its acceleration uniformly within that action's interval (on
   the 0.001 ft/s^2 grid the file is written with).  Positions outside the sections use the
-  nearest section's policy.
+  nearest section's policy.  Behaviour changes over a stretch of road, not at one foot:
+  within ``transition_ft / 2`` (default 5 ft) of a section bound the policy is a linear
+  blend of the two sections' policies, half and half at the bound (truth.json's bounds).
 * Free cars: a lane-6 car with no leader within FREE_GAP (a platoon head; written with
   Preceding 0) and the unrecorded cars beyond 1600 ft drive by the Intelligent Driver Model
   toward a smoothly varying desired speed (25-55 ft/s, knots 120 s apart, plus a personal
@@ -132,6 +134,44 @@ POST_MERGE = TaskStyle("post-merge: closes up and accelerates readily", 40.0, 10
 SINGLE = PRE_MERGE
 STYLE_FIELDS = ("gap_target", "tau", "k_brake", "k_accel", "c")
 
+TRUTHS = ("myopic", "planning")
+# The planning truth's reward (:func:`planning_reward`): scales of the gap and relvel terms,
+# the penalty for closing in on a leader within SAFE_GAP, and the action scale of the
+# comfort cost.
+PLAN_GAP_SCALE = 50.0  # ft
+PLAN_RELVEL_SCALE = 15.0  # ft/s
+PLAN_UNSAFE = 20.0  # reward units at gap 0 while closing
+PLAN_ACCEL_SCALE = 9.0  # ft/s^2
+
+
+@dataclass(frozen=True)
+class PlanningStyle:
+    """A section's preferences under the planning truth (see :func:`planning_reward`).
+
+    ``gap_target`` g* (ft) and ``tau`` (s) set the preferred relvel at a gap, ``(gap -
+    g*) / tau`` (clipped to [-V_OPEN, V_CLOSE]); ``w_gap`` and ``w_relvel`` weigh being off
+    g* and off that relvel; ``comfort`` is the cost of hard accelerations and brakes;
+    ``c`` the rationality of ``softmax(c Q*)``.
+    """
+
+    name: str
+    gap_target: float
+    tau: float
+    w_gap: float
+    w_relvel: float
+    comfort: float
+    c: float
+
+
+# (weights tuned so that the traffic stays stable: negative gaps and stopped cars about as
+# rare as under the myopic truth; the policies' entropy is close to the myopic truth's)
+PLAN_PRE_MERGE = PlanningStyle("pre-merge: normal following", 60.0, 12.0, 0.5, 2.0, 12.0, 0.3)
+PLAN_MERGE = PlanningStyle("merge: courteous, keeps a long gap, brakes readily",
+                           90.0, 12.0, 0.5, 1.4, 4.8, 0.25)
+PLAN_POST_MERGE = PlanningStyle("post-merge: closes up, holds relvel near its target",
+                                40.0, 8.0, 0.35, 3.0, 18.0, 0.35)
+PLAN_FIELDS = ("gap_target", "tau", "w_gap", "w_relvel", "comfort", "c")
+
 
 @dataclass(frozen=True)
 class Simulation:
@@ -181,14 +221,26 @@ class SimulateOptions(Options):
     TABLE = "simulate"
 
     seed: int = option(0, ge=0, help="seed of every random draw")
+    engine: str = option("own", choices=("own", "sumo"),
+                         help="own: this package's simulator with known rewards; sumo: Eclipse "
+                              "SUMO merge traffic (needs mergeirl[sumo]; see docs/sumo.md)")
     n_vehicles: int = option(1500, ge=2, flag="--vehicles", metavar="N",
                              help="vehicles that drive in lane 6, merged ramp cars included "
                                   "(the default is about the thesis's data)")
     sections: str = option(",".join(f"{v:g}" for v in DEFAULT_SECTIONS), metavar="Y0,Y1,...",
                            help="section edges in ft, increasing")
     single_policy: bool = option(False, help="one reward and policy for the whole road")
+    transition_ft: float = option(10.0, ge=0, flag="--transition", metavar="FT",
+                                  help="stretch of road (ft) around each section bound over which "
+                                       "car A's policy blends into the next section's (the bounds "
+                                       "are its midpoints; 0: a step)")
     statespace: str = option("thesis", metavar="NAME|FILE.toml",
                              help="state space: thesis, fine, or a TOML file of bin edges")
+    truth: str = option("myopic", choices=TRUTHS,
+                        help="the true rewards: myopic (every state's best reward equal, so "
+                             "V* is flat and the policy is softmax(c R)) or planning "
+                             "(state-dependent rewards and a comfort cost: V* varies and the "
+                             "look-ahead shapes the policy)")
 
     def check(self) -> None:
         try:
@@ -201,12 +253,18 @@ class SimulateOptions(Options):
         return parse_sections(self.sections)
 
 
-def section_styles(n_sections: int) -> list[TaskStyle]:
+def section_styles(n_sections: int, truth: str = "myopic") -> list[Any]:
     """One style per section: pre-merge, merge, post-merge for 3; interpolated along the road
-    (by section index) for other counts, so neighbouring sections always differ."""
+    (by section index) for other counts, so neighbouring sections always differ.
+    ``truth="planning"`` gives :class:`PlanningStyle` s, else :class:`TaskStyle` s."""
+    if truth not in TRUTHS:
+        raise InputError(f"truth: must be one of {', '.join(TRUTHS)}, got {truth!r}")
+    planning = truth == "planning"
     if n_sections == 1:
-        return [SINGLE]
-    anchors = (PRE_MERGE, MERGE, POST_MERGE)
+        return [PLAN_PRE_MERGE if planning else SINGLE]
+    anchors = (PLAN_PRE_MERGE, PLAN_MERGE, PLAN_POST_MERGE) if planning else (
+        PRE_MERGE, MERGE, POST_MERGE)
+    style_fields = PLAN_FIELDS if planning else STYLE_FIELDS
     out = []
     for m in range(n_sections):
         t = 2.0 * m / (n_sections - 1)  # 0 .. 2 over the anchors
@@ -214,8 +272,8 @@ def section_styles(n_sections: int) -> list[TaskStyle]:
         w = t - i
         a, b = anchors[i], anchors[i + 1]
         name = a.name if w == 0 else (b.name if w == 1 else f"{1 - w:.2f} {a.name} + {w:.2f} {b.name}")
-        out.append(TaskStyle(name, *((1 - w) * getattr(a, f) + w * getattr(b, f)
-                                     for f in STYLE_FIELDS)))
+        out.append(type(a)(name, *((1 - w) * getattr(a, f) + w * getattr(b, f)
+                                   for f in style_fields)))
     return out
 
 
@@ -265,7 +323,31 @@ def true_reward(ss: StateSpace, style: TaskStyle) -> np.ndarray:
     return R / R.sum(axis=1, keepdims=True)  # exact sums; the change is at rounding level
 
 
-def true_model(ss: StateSpace, styles: Sequence[TaskStyle], *, seed: int = 0,
+def planning_reward(ss: StateSpace, style: PlanningStyle) -> np.ndarray:
+    """The planning truth's R[s, a] = r(s) - comfort (a / PLAN_ACCEL_SCALE)^2 at the cell
+    and action centres, with
+
+    ``r(s) = -w_gap ((gap - g*) / PLAN_GAP_SCALE)^2 - w_relvel ((relvel - v*) /
+    PLAN_RELVEL_SCALE)^2 - PLAN_UNSAFE max(0, 1 - gap / SAFE_GAP) [relvel >= 0]``,
+    ``v* = clip((gap - g*) / tau, -V_OPEN, V_CLOSE)``.
+
+    The state term says where a driver wants to be, not what to do: the only action term
+    is the comfort cost, so the policy ``softmax(c Q*)`` gets its shape from the look-ahead
+    ``gamma T V*`` (``softmax(c R)`` is nearly uniform), V* varies across states and the
+    sections' g* separate their policies through the future.
+    """
+    gap_c, relvel_c = ss.state_center(np.arange(ss.n_states))
+    off = gap_c - style.gap_target
+    v_star = np.clip(np.sign(off) * np.maximum(np.abs(off) - GAP_DEADBAND, 0.0) / style.tau,
+                     -V_OPEN, V_CLOSE)
+    r = (-style.w_gap * (off / PLAN_GAP_SCALE) ** 2
+         - style.w_relvel * ((relvel_c - v_star) / PLAN_RELVEL_SCALE) ** 2
+         - PLAN_UNSAFE * np.clip(1.0 - gap_c / SAFE_GAP, 0.0, None) * (relvel_c >= 0))
+    accel = ss.action_center(np.arange(ss.n_actions))
+    return r[:, None] - style.comfort * (accel[None, :] / PLAN_ACCEL_SCALE) ** 2
+
+
+def true_model(ss: StateSpace, styles: Sequence[Any], *, seed: int = 0,
                gamma: float = GAMMA) -> dict[str, Any]:
     """Rewards, c, Q and policies per section: ``pi_m = softmax(c_m Q*(T, R_m, gamma))``.
 
@@ -274,7 +356,8 @@ def true_model(ss: StateSpace, styles: Sequence[TaskStyle], *, seed: int = 0,
     from ``solve.value_iteration`` with a fine tolerance (``VI_EPS``).
     """
     T = transition_model(ss, np.empty(0), np.empty(0), n_samples=DEFAULT_SAMPLES, seed=seed, dt=DT)
-    rewards = np.stack([true_reward(ss, st) for st in styles])
+    rewards = np.stack([planning_reward(ss, st) if isinstance(st, PlanningStyle)
+                        else true_reward(ss, st) for st in styles])
     c = np.array([st.c for st in styles], dtype=np.float64)
     q_exact = getattr(solve, "q_exact", None)
     if q_exact is not None:
@@ -341,10 +424,14 @@ def _idm(v: float, gap: float, dv: float, v0: float, p: np.ndarray) -> float:
 @numba.njit(cache=True, nogil=True)
 def _run_frames(p, C, knots, y, v, length, x_off, v_off, lane, free, merge_y, merge_frame,
                 speed_off, ord6, ord7, entry_gap, is_head, entry_dv, head_dv, release,
-                ramp_merge_y, ramp_speed_off, ramp_dv, cdf, inner, lo_k, hi_k, gap_edges,
+                ramp_merge_y, ramp_speed_off, ramp_dv, cdf, inner, half, lo_k, hi_k, gap_edges,
                 relvel_edges, pool, acc, rows, car_a, max_frames):  # type: ignore[no-untyped-def]
     """Run frames until done, ``max_frames`` frames, or the uniforms in ``pool`` or the
-    output buffers could run short.  Returns (rows written, car-A rows written)."""
+    output buffers could run short.  Returns (rows written, car-A rows written).
+
+    Within ``half`` ft of an inner section bound car A's policy is a blend of the two
+    sections' policies, the neighbour's weight rising linearly from 0 at ``half`` ft away
+    to 1/2 at the bound (``transition_ft = 2 half``); ``half = 0``: no blend."""
     dt, road_end, sim_end, free_gap = p[0], p[1], p[2], p[3]
     ramp_end, min_gap, ramp_room = p[4], p[5], p[6]
     n_main, n_ramp = entry_gap.size, release.size
@@ -427,9 +514,19 @@ def _run_frames(p, C, knots, y, v, length, x_off, v_off, lane, free, merge_y, me
                 continue
             s = _n_le(gap_edges, gap) * n_rel + (n_rel - 1 - _n_le(relvel_edges, dv))
             m = _n_le(inner, y[i])
+            o = m  # the neighbouring section blended in, with weight t
+            t = 0.0
+            if half > 0.0:
+                if m < inner.size and y[i] > inner[m] - half:
+                    o = m + 1
+                    t = (y[i] - (inner[m] - half)) / (2.0 * half)
+                elif m > 0 and y[i] < inner[m - 1] + half:
+                    o = m - 1
+                    t = (inner[m - 1] + half - y[i]) / (2.0 * half)
             u = pool[pu]
             a = 0
-            while a < n_act - 1 and cdf[m, s, a] <= u:
+            # the blend's cdf; t = 0 gives cdf[m] exactly, so no blend is the old draw
+            while a < n_act - 1 and (1.0 - t) * cdf[m, s, a] + t * cdf[o, s, a] <= u:
                 a += 1
             span = hi_k[a] - lo_k[a]
             acc[i] = (lo_k[a] + min(int(pool[pu + 1] * span), span - 1)) / 1000.0
@@ -580,9 +677,19 @@ def _params() -> np.ndarray:
 
 
 def _traffic(rng: np.random.Generator, ss: StateSpace, policies: np.ndarray, edges: np.ndarray,
-             n_main: int, n_ramp: int, progress: bool) -> tuple[np.ndarray, np.ndarray,
-                                                                 dict[str, np.ndarray], dict[str, int]]:
-    """Simulate until every car has left; returns (rows, car-A rows, per-vehicle arrays, counts)."""
+             n_main: int, n_ramp: int, progress: bool, transition_ft: float = 0.0
+             ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], dict[str, int]]:
+    """Simulate until every car has left; returns (rows, car-A rows, per-vehicle arrays, counts).
+
+    ``transition_ft``: the stretch around each inner section bound over which car A's
+    policy blends into the next section's (see ``_run_frames``); at most the shortest
+    section, so that no position blends more than two sections.
+    """
+    shortest = float(np.min(np.diff(edges)))
+    if not (math.isfinite(transition_ft) and 0.0 <= transition_ft) or (
+            edges.size > 2 and transition_ft > shortest):
+        raise InputError(f"transition_ft: must be between 0 and the shortest section "
+                         f"({shortest:g} ft), got {transition_ft:g}")
     n = n_main + n_ramp
     # per vehicle, by id - 1 (ids are given in order of entry)
     veh = {"length": np.round(rng.uniform(14.0, 17.0, n), 3),
@@ -635,7 +742,8 @@ def _traffic(rng: np.random.Generator, ss: StateSpace, policies: np.ndarray, edg
             nr, na = _run_frames(p, C, knots, y, v, veh["length"], x_off, v_off, lane, free,
                                  merge_y, merge_frame, speed_off, ord6, ord7, entry_gap, is_head,
                                  entry_dv, head_dv, release, ramp_merge_y, ramp_speed_off, ramp_dv,
-                                 cdf, inner, lo_k, hi_k, ss.gap_edges, ss.relvel_edges, pool, acc,
+                                 cdf, inner, transition_ft / 2.0, lo_k, hi_k, ss.gap_edges,
+                                 ss.relvel_edges, pool, acc,
                                  rows, car_a, CHUNK_FRAMES)
             rows_out.append(rows[:nr].copy())
             car_a_out.append(car_a[:na].copy())
@@ -709,13 +817,15 @@ def simulate(*, options: SimulateOptions | None = None, sections: Sequence[float
     if single_policy:
         edges = np.array([edges[0], edges[-1]])
     bounds = np.column_stack([edges[:-1], edges[1:]])
-    styles = section_styles(bounds.shape[0])
+    styles = section_styles(bounds.shape[0], opts.truth)
+    planning = opts.truth == "planning"
     model = true_model(ss, styles, seed=seed)
 
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
     n_ramp = int(round(RAMP_SHARE * n_vehicles))
     rows, car_a_rows, veh, counts = _traffic(rng, ss, model["policies"], edges,
-                                             n_vehicles - n_ramp, n_ramp, progress)
+                                             n_vehicles - n_ramp, n_ramp, progress,
+                                             opts.transition_ft)
     frames = _frames_table(rows, veh)
     car_a = _car_a_table(car_a_rows)
     lane6 = frames["lane"].to_numpy() == MAIN_LANE
@@ -731,11 +841,17 @@ def simulate(*, options: SimulateOptions | None = None, sections: Sequence[float
         "rewards": model["rewards"].tolist(),
         "c": model["c"].tolist(),
         "policies": model["policies"].tolist(),
-        "styles": [{"name": st.name, **{f: getattr(st, f) for f in STYLE_FIELDS}}
+        "truth": opts.truth,
+        "styles": [{"name": st.name, **{f: getattr(st, f)
+                                        for f in (PLAN_FIELDS if planning else STYLE_FIELDS)}}
                    for st in styles],
-        "reward_model": {"gap_deadband": GAP_DEADBAND, "v_open": V_OPEN, "v_close": V_CLOSE,
-                         "safe_gap": SAFE_GAP, "safe_brake": SAFE_BRAKE,
-                         "safe_opening": SAFE_OPENING, "sigma": SIGMA, "r_max": R_MAX},
+        "reward_model": ({"form": "planning_reward", "gap_scale": PLAN_GAP_SCALE,
+                          "relvel_scale": PLAN_RELVEL_SCALE, "unsafe": PLAN_UNSAFE,
+                          "safe_gap": SAFE_GAP, "accel_scale": PLAN_ACCEL_SCALE,
+                          "v_open": V_OPEN, "v_close": V_CLOSE} if planning else
+                         {"form": "true_reward", "gap_deadband": GAP_DEADBAND, "v_open": V_OPEN,
+                          "v_close": V_CLOSE, "safe_gap": SAFE_GAP, "safe_brake": SAFE_BRAKE,
+                          "safe_opening": SAFE_OPENING, "sigma": SIGMA, "r_max": R_MAX}),
         "seed": int(seed),
         "n_vehicles": n_vehicles,
         "n_vehicles_counts": "every vehicle that drives in lane 6, merged ramp cars included",
@@ -747,6 +863,7 @@ def simulate(*, options: SimulateOptions | None = None, sections: Sequence[float
         "solver": model["solver"],
         "merge_zone": list(MERGE_ZONE),
         "road_end": ROAD_END,
+        "transition_ft": float(opts.transition_ft) if bounds.shape[0] > 1 else 0.0,
         "free_gap": FREE_GAP,
         "stats": stats,
     }

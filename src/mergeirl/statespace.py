@@ -40,7 +40,17 @@ ACTION_NAMES = ("high brake", "medium brake", "low brake", "zero", "low accel", 
 
 
 def _check_edges(name: str, edges: Any) -> np.ndarray:
-    arr = np.asarray(edges, dtype=np.float64)
+    if isinstance(edges, str | bytes | dict) or (
+            isinstance(edges, list | tuple)
+            and not all(isinstance(v, int | float | np.number) and not isinstance(v, bool)
+                        for v in edges)):
+        raise InputError(f"state space: {name} must be a non-empty list of numbers, "
+                         f"got {edges!r:.80}")
+    try:
+        arr = np.asarray(edges, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"state space: {name} must be a non-empty list of numbers, "
+                         f"got {edges!r:.80}") from None
     if arr.ndim != 1 or arr.size < 1:
         raise InputError(f"state space: {name} must be a non-empty list of numbers")
     if not np.all(np.isfinite(arr)):
@@ -76,7 +86,10 @@ class StateSpace:
         object.__setattr__(self, "accel_edges", a)
         for nm, rng, edges in (("gap_range", self.gap_range, g), ("relvel_range", self.relvel_range, r),
                                ("accel_range", self.accel_range, a)):
-            lo, hi = float(rng[0]), float(rng[1])
+            pair = _check_edges(nm, rng)
+            if pair.size != 2:
+                raise InputError(f"state space: {nm} must be two numbers [low, high]")
+            lo, hi = float(pair[0]), float(pair[1])
             if not (lo < edges[0] and hi > edges[-1]):
                 raise InputError(f"state space: {nm} {[lo, hi]} must enclose all edges")
             object.__setattr__(self, nm, (lo, hi))
@@ -204,6 +217,9 @@ class StateSpace:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> StateSpace:
+        """The state space of a :meth:`to_dict` record; anything else raises InputError."""
+        if not isinstance(d, dict):
+            raise InputError(f"state space: must be a table of bin edges, got {type(d).__name__}")
         known = {"name", "gap_edges", "relvel_edges", "accel_edges", "gap_range", "relvel_range",
                  "accel_range"}
         unknown = set(d) - known
@@ -211,7 +227,8 @@ class StateSpace:
             raise InputError(f"state space: unknown keys {sorted(unknown)}")
         base = thesis()
         kw: dict[str, Any] = {k: d.get(k, getattr(base, k)) for k in known if k != "name"}
-        return cls(**{k: (tuple(v) if k.endswith("_range") else v)  # type: ignore[arg-type]
+        return cls(**{k: (tuple(v) if k.endswith("_range") and isinstance(v, list | tuple)  # type: ignore[arg-type]
+                          else v)
                       for k, v in kw.items()},
                    name=str(d.get("name", "custom")))
 
@@ -238,14 +255,16 @@ def from_toml(path: Path | str) -> StateSpace:
     optionally ``gap_range``, ``relvel_range``, ``accel_range``; missing keys take the
     thesis's values.
     """
+    from mergeirl.io import read_text
+
     path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: file not found")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(read_text(path, "a state-space TOML file of bin edges"))
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
     data = data.get("statespace", data)
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: [statespace] must be a table of bin edges")
     try:
         return StateSpace.from_dict({"name": path.stem, **data})
     except InputError as exc:
@@ -258,6 +277,8 @@ def get(spec: str | None) -> StateSpace:
         return thesis()
     if spec in PRESETS:
         return PRESETS[spec]()
+    if Path(spec).is_dir():
+        raise InputError(f"{spec}: a folder, not a state space (thesis, fine, or a .toml file)")
     if Path(spec).suffix == ".toml" or Path(spec).exists():
         return from_toml(spec)
     raise InputError(f"state space: unknown preset {spec!r} (choose thesis, fine, or a .toml file)")

@@ -8,14 +8,35 @@ counts those pieces (the thesis's N_m).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from mergeirl.errors import InputError
+from mergeirl.options import OptionError
 
-ROAD = (0.0, 1200.0)
+ROAD = (0.0, 1200.0)  # ft: the thesis's road window (Sec. 3.1), the default of extract's `road`
+
+
+def parse_road(text: object, *, name: str = "road") -> tuple[float, float]:
+    """``"LO,HI"`` (or a pair of numbers) -> the road window ``(lo, hi)`` in ft, ``lo < hi``,
+    both finite; anything else raises :class:`~mergeirl.options.OptionError` (an InputError)
+    naming ``name``, so that an options record names the option as the user wrote it."""
+    parts: Any = text.split(",") if isinstance(text, str) else text
+    try:
+        lo, hi = (float(v) for v in parts)
+    except (TypeError, ValueError):
+        raise OptionError(name, f"must be LO,HI in ft (e.g. 0,1200), got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise OptionError(name, f"must be two finite numbers LO < HI in ft, got {text!r}")
+    return lo, hi
+
+
+def format_road(road: tuple[float, float]) -> str:
+    """``(0.0, 1200.0)`` -> ``"0,1200"`` (the form of extract's ``road`` option)."""
+    return f"{road[0]:.12g},{road[1]:.12g}"
 
 
 def check_bounds(bounds: object) -> np.ndarray:
@@ -57,9 +78,10 @@ def task_counts(traj: pd.DataFrame, bounds: object, n_states: int, n_actions: in
     return N.astype(np.float64), n_traj
 
 
-def whole_road() -> np.ndarray:
-    """The whole road as one task, used when a run has no ``sections.json``."""
-    return np.array([ROAD])
+def whole_road(road: tuple[float, float] = ROAD) -> np.ndarray:
+    """The whole road window as one task (1, 2), used when a run has no ``sections.json``
+    and for the pooled model."""
+    return np.array([[float(road[0]), float(road[1])]])
 
 
 # Probabilities are floored here before the log so that a policy that gives an observed
@@ -83,6 +105,21 @@ def heldout_split(traj: pd.DataFrame, fraction: float = 0.2, seed: int = 0
     return traj.loc[~is_test].reset_index(drop=True), traj.loc[is_test].reset_index(drop=True)
 
 
+def policy_rows(policy: np.ndarray, frames: pd.DataFrame, bounds: Any
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(rows, actions, keep)``: the policy row ``pi_m(. | s)`` (n, A) and the observed
+    action of each frame on the road of ``bounds`` (``keep`` masks those frames)."""
+    b = check_bounds(bounds)
+    policy = np.asarray(policy, dtype=np.float64)
+    if policy.ndim != 3 or policy.shape[0] != b.shape[0]:
+        raise InputError(f"policy has shape {policy.shape}, expected ({b.shape[0]}, S, A)")
+    m = section_of(frames["y"].to_numpy(), b)
+    keep = m >= 0
+    s = frames["state"].to_numpy()[keep].astype(np.int64)
+    a = frames["action"].to_numpy()[keep].astype(np.int64)
+    return policy[m[keep], s], a, keep
+
+
 def score_policy(policy: np.ndarray, test: pd.DataFrame, bounds: Any) -> dict[str, float | int]:
     """Log-likelihood per step and action accuracy of ``policy`` (M, S, A) over the frames
     of ``test`` that lie in one of ``bounds``' sections (frames off the road feed no task).
@@ -90,19 +127,10 @@ def score_policy(policy: np.ndarray, test: pd.DataFrame, bounds: Any) -> dict[st
     Ties in the argmax go to the lowest action index.  With no scored frame both scores
     are NaN and ``steps`` is 0.
     """
-    b = check_bounds(bounds)
-    policy = np.asarray(policy, dtype=np.float64)
-    if policy.ndim != 3 or policy.shape[0] != b.shape[0]:
-        raise InputError(f"policy has shape {policy.shape}, expected ({b.shape[0]}, S, A)")
-    m = section_of(test["y"].to_numpy(), b)
-    keep = m >= 0
-    m = m[keep]
-    s = test["state"].to_numpy()[keep].astype(np.int64)
-    a = test["action"].to_numpy()[keep].astype(np.int64)
-    steps = int(m.size)
+    rows, a, _ = policy_rows(policy, test, bounds)
+    steps = int(a.size)
     if steps == 0:
         return {"loglik_per_step": float("nan"), "accuracy": float("nan"), "steps": 0}
-    rows = policy[m, s]
     p = rows[np.arange(steps), a]
     return {
         "loglik_per_step": float(np.mean(np.log(np.maximum(p, PROB_FLOOR)))),

@@ -22,9 +22,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def summary_table(s: dict[str, Any]) -> str:
     """The extract summary as a short aligned table."""
     n_states = len(s["frames_per_state"])
-    rows = [("rows read", s["rows_read"]),
-            ("duplicates dropped", s["duplicates_dropped"]),
-            (f"lane {s['config']['lane']} rows", s["lane_rows"])]
+    rows: list[tuple[str, Any]] = [("rows read", s["rows_read"])]
+    # What the reader left out, by cause (an older summary has only the duplicates' count).
+    dropped = s.get("rows_dropped") or {"duplicates": s["duplicates_dropped"]}
+    rows += [(f"rows dropped: {k.replace('_', ' ')}", v) for k, v in dropped.items()]
+    if s.get("own_leader_rows"):
+        rows.append(("rows naming themselves leader (taken as none)", s["own_leader_rows"]))
+    if s["config"].get("location", "") is None:
+        rows.append(("location", "not applied (no Location column)"))
+    rows += [(f"lane {s['config']['lane']} rows", s["lane_rows"])]
     rows += [(f"dropped: {k}", v) for k, v in s["dropped"].items()]
     rows += [("car-A frames", s["frames"]), ("vehicles", s["vehicles"]),
              ("trajectories", s["trajectories"]),

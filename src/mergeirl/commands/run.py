@@ -8,7 +8,8 @@ from pathlib import Path
 
 from mergeirl.errors import InputError
 
-HELP = "run every stage on NGSIM files with one TOML config (defaults: the thesis's)"
+HELP = ("run every stage on NGSIM files with one TOML config (defaults: the thesis's); "
+        "stages whose inputs and settings are unchanged are skipped, as make would")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="inference method (default: the config's, mcmc)")
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of every stage, at least 0 (default: the config's, 0)")
+    parser.add_argument("--road", metavar="LO,HI", default=None,
+                        help="car A's road window in ft (default: the config's, 0,1200)")
     parser.add_argument("--truth", metavar="FILE", default=None,
                         help="truth.json of simulated data, for the evaluation")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
@@ -43,7 +46,7 @@ def main(args: argparse.Namespace) -> int:
     if args.truth is not None and not Path(args.truth).is_file():
         raise InputError(f"--truth: {args.truth}: file not found")
     cfg = load_config(args.config, {"infer.model": args.model, "infer.method": args.method,
-                                    "evaluate.truth": args.truth})
+                                    "evaluate.truth": args.truth, "extract.road": args.road})
     if args.seed is not None:
         set_seed(cfg, args.seed, name="--seed")
     out = run_pipeline(args.inputs, args.run, cfg, progress=not args.quiet)

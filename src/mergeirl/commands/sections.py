@@ -39,7 +39,9 @@ def format_result(res: dict[str, Any]) -> str:
         out += _table(res["raw_bounds"], res["raw_support"])
         adj = cfg["adjust"]
         test = adj.get("test") or {}
-        tested = f"; neighbours merged at p > {test['level']:g}" if test.get("level") else ""
+        null = f", {test['null']} null" if test.get("null") else ""
+        tested = (f"; neighbours merged at p > {test['level']:g}{null}" if test.get("level")
+                  else "")
         out.append(f"sections after adjustment (Table 3.2 analogue; min length "
                    f"{adj['min_length_ft']:g} ft, min support {adj['min_support']}, into "
                    f"{adj['into']}{tested}): {len(res['bounds'])}")
@@ -53,13 +55,26 @@ def format_result(res: dict[str, Any]) -> str:
         cfg = res["config"]
         how = (f"held-out score, {cfg['n_folds']} vehicle folds" if cfg["criterion"] == "heldout"
                else "BIC score")
+        rule = cfg.get("k_rule")
+        if rule == "1se":
+            how += f"; K by the one-standard-error rule, best score at K = {res.get('best_k')}"
+        minimum = cfg.get("min_length_ft") or 0
+        how += f"; sections of at least {minimum:g} ft" if minimum else ""
         out.append(f"optimal segmentation ({how}): {len(res['bounds'])} sections")
         out += _table(res["bounds"], res["support"])
-        out.append(f"  {'K':>2}  {'score':>14}  {'log-lik':>14}  inner bounds")
+        se = res.get("se_by_k") or {}
+        out.append(f"  {'K':>2}  {'score':>14}  {'SE of diff':>10}  {'log-lik':>14}  inner bounds")
         for k, v in res["scores"].items():
             mark = "*" if int(k) == cfg["k"] else " "
             inner = ", ".join(f"{b[0]:g}" for b in res["bounds_by_k"][k][1:])
-            out.append(f"{mark} {k:>2}  {v:>14.1f}  {res['loglik_by_k'][k]:>14.1f}  {inner}")
+            err = f"{se[k]:>10.1f}" if k in se else f"{'':>10}"
+            out.append(f"{mark} {k:>2}  {v:>14.1f}  {err}  {res['loglik_by_k'][k]:>14.1f}  {inner}")
+    view = res.get("change_view")
+    if view:
+        hits = [f"{c:g}" for c, d, b in zip(view["y"], view["distance"], view["band"], strict=True)
+                if d is not None and b is not None and d > b]
+        out.append(f"change view ({view['bin_ft']:g} ft bins): distance above the noise band at "
+                   + (", ".join(hits) + " ft" if hits else "no bin"))
     return "\n".join(out)
 
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from mergeirl import provenance
 from mergeirl.errors import InputError
 from mergeirl.inference.options import (
     DEFAULT_METHOD,
@@ -35,7 +36,7 @@ from mergeirl.inference.options import (
     MODELS,
     InferOptions,
 )
-from mergeirl.inference.result import Posterior, write_posterior
+from mergeirl.inference.result import Posterior, write_model_posterior, write_posterior
 from mergeirl.mdp import MDP
 
 __all__ = ["DEFAULT_METHOD", "DEFAULT_MODEL", "METHODS", "MODELS", "InferOptions", "Posterior",
@@ -47,7 +48,7 @@ def resolve(options: InferOptions | None = None, **overrides: Any) -> InferOptio
     ``seed`` or any option of the chosen method's record; an option of another method, or
     no option at all, raises InputError naming it."""
     base = options or InferOptions()
-    top: dict[str, Any] = {k: overrides.pop(k) for k in ("model", "method", "seed")
+    top: dict[str, Any] = {k: overrides.pop(k) for k in ("model", "method", "seed", "beside")
                            if k in overrides}
     opts = InferOptions.make(top, base=base)
     if overrides:
@@ -114,11 +115,13 @@ def compare_options(opts: InferOptions) -> InferOptions | None:
     if (opts.model, opts.method) != ("thesis", "mcmc") or not opts.mcmc.compare:
         return None
     m = opts.mcmc
+    # never longer than the main fit: a quick run (--warmup/--draws) compares quickly too
     return dataclasses.replace(opts, mcmc=dataclasses.replace(
-        m, chains=1, warmup=m.compare_warmup, draws=m.compare_draws, compare=False,
-        workers=None, scheduler=None))
+        m, chains=1, warmup=min(m.compare_warmup, m.warmup), draws=min(m.compare_draws, m.draws),
+        compare=False, workers=None, scheduler=None))
 
 
+@provenance.stage("infer", resolve)
 def infer_run(run: Path | str, options: InferOptions | None = None, *, progress: bool = True,
               restart: bool = False, **overrides: Any) -> dict[str, Any]:
     """The ``infer`` stage on a run folder: fit the model to the run's sections, compare
@@ -146,9 +149,31 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
     N, n_traj = task_counts(traj, bounds, mdp.n_states, mdp.n_actions)
     if N.sum() == 0:
         raise InputError(f"{run}: no car-A frames inside the sections {bounds.tolist()}")
+    extra: dict[str, Any] = {}
+    if opts.model == "structured" and opts.structured.dispersion == "estimate":
+        # frames held for many steps are not independent: the likelihood's power is divided
+        # by their overdispersion (mergeirl.calibration)
+        from mergeirl.calibration import dispersion
+
+        disp = dispersion(traj, bounds, mdp.n_states, mdp.n_actions)
+        opts = dataclasses.replace(opts, structured=dataclasses.replace(
+            opts.structured, phi=disp["phi"]))
+        extra["dispersion"] = disp
+    beside: dict[str, Any] = {}
+    for name in opts.beside_models():
+        # fitted first, so that the main model's posterior is the one written last
+        b_opts = dataclasses.replace(opts, model=name, method="mcmc", beside="")
+        if name == "thesis":
+            b_opts = dataclasses.replace(b_opts, mcmc=dataclasses.replace(b_opts.mcmc,
+                                                                          compare=False))
+        b_res = fit(N, n_traj, mdp, b_opts, progress=progress)
+        write_model_posterior(run, b_res, bounds=bounds, N=N)
+        b_sum = b_res.summary()
+        beside[name] = {k: b_sum.get(k) for k in ("method", "seconds", "warning", "diagnostics")}
+    if beside:
+        extra["beside"] = beside
     result = fit(N, n_traj, mdp, opts, progress=progress, restart=restart,
                  checkpoint=run / CHECKPOINT_NAME if opts.method == "lw" else None)
-    extra: dict[str, Any] = {}
     cheap = compare_options(opts)
     if cheap is not None:
         t0 = time.perf_counter()
@@ -157,11 +182,15 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
             return np.asarray(fit(Nk, nk, mdp, cheap, progress=progress).policy_mean)
 
         mc = compare_sections(traj, mdp, fit_policy, extra={len(bounds): bounds},
-                              seed=opts.seed)
+                              seed=opts.seed, road=rf.load_road(run))
         mc["sampler"] = {"chains": cheap.mcmc.chains, "warmup": cheap.mcmc.warmup,
                          "draws": cheap.mcmc.draws}
         mc["seconds"] = time.perf_counter() - t0
         extra["model_comparison"] = mc
+    if opts.model == "structured" and opts.structured.compare:
+        scales = result.summary().get("scales", {}).get("values")
+        extra["model_comparison"] = _compare_structured(traj, mdp, bounds, opts, rf.load_road(run),
+                                                        scales)
     from mergeirl.inference.netcdf import VehicleCounts
 
     # each vehicle's counts feed posterior.nc's log-likelihood, which only samplers write
@@ -169,3 +198,31 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
                 if getattr(result, "draws", None) is not None else None)
     return write_posterior(run, result, bounds=bounds, N=N, n_traj=n_traj, extra=extra,
                            vehicles=vehicles)
+
+
+def _compare_structured(traj: Any, mdp: MDP, bounds: np.ndarray, opts: InferOptions,
+                        road: tuple[float, float], scales: dict[str, float] | None
+                        ) -> dict[str, Any]:
+    """The thesis's hypothesis in the structured model: held-out scores for 1-4 sections
+    (and the run's), each fitted at its Laplace mode with the main fit's scales (no
+    sampling, no second empirical-Bayes search).  The scales' posterior is the main fit's
+    (``tau`` against ``sigma``: how much the sections differ)."""
+    from mergeirl.inference import structured
+    from mergeirl.inference.compare import compare_sections
+
+    t0 = time.perf_counter()
+    so = opts.structured
+    if scales is not None and so.scale_values is None:
+        values = [float(scales[k]) for k in structured.SCALE_NAMES]
+        # a scale of 0 (values off) stays off: prepare drops its patterns
+        so = dataclasses.replace(so, scale_values=tuple(max(v, 1e-6) for v in values))
+
+    def fit_policy(Nk: np.ndarray, nk: np.ndarray) -> np.ndarray:
+        return structured.laplace_policy(structured.prepare(Nk, nk, mdp, so), so.soft)
+
+    mc = compare_sections(traj, mdp, fit_policy, extra={len(bounds): bounds}, seed=opts.seed,
+                          road=road)
+    mc["fit"] = "Laplace mode at the main fit's scales"
+    mc["scales"] = scales
+    mc["seconds"] = time.perf_counter() - t0
+    return mc

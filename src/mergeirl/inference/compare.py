@@ -20,11 +20,12 @@ from mergeirl.mdp import MDP
 def compare_sections(traj: Any, mdp: MDP, fit_policy: Callable[[np.ndarray, np.ndarray], np.ndarray],
                      *, ks: tuple[int, ...] = (1, 2, 3, 4),
                      extra: dict[int, np.ndarray] | None = None, fraction: float = 0.2,
-                     seed: int = 0) -> dict[str, Any]:
+                     seed: int = 0, road: tuple[float, float] = (0.0, 1200.0)) -> dict[str, Any]:
     """Held-out log-likelihood per step with K sections, for each K in ``ks``.
 
     ``fit_policy(N, n_traj) -> policy (M, S, A)`` fits the model to per-task counts of the
-    training vehicles; ``extra`` adds named candidate bounds (e.g. the run's own sections).
+    training vehicles; ``extra`` adds named candidate bounds (e.g. the run's own sections);
+    ``road`` is the window the sections tile (the run's, :func:`mergeirl.runfolder.load_road`).
     """
     from mergeirl import sections as sec
     from mergeirl.tasks import heldout_split, score_policy, task_counts
@@ -32,9 +33,10 @@ def compare_sections(traj: Any, mdp: MDP, fit_policy: Callable[[np.ndarray, np.n
     train, test = heldout_split(traj, fraction, seed)
     ss = mdp.statespace
     counts = sec.atom_counts(train["y"].to_numpy(), train["state"].to_numpy(),
-                             train["action"].to_numpy(), ss.n_states, ss.n_actions)
+                             train["action"].to_numpy(), ss.n_states, ss.n_actions, road=road)
     # sections of at least 50 ft (20 atoms): no slivers at the sparse ends of the road
-    seg = sec.segment(counts, max_sections=max(ks), seed=seed, min_atoms=20)
+    seg = sec.segment(counts, max_sections=max(ks), seed=seed, min_atoms=20, road=road,
+                      rule="best")
     candidates = {k: np.asarray(seg.bounds_by_k[k]) for k in ks if k in seg.bounds_by_k}
     for k, b in (extra or {}).items():
         candidates.setdefault(int(k), np.asarray(b))

@@ -99,12 +99,6 @@ def datatree(posterior: dict[str, np.ndarray], stats: dict[str, np.ndarray], *,
 
 def write(path: Path | str, tree: Any) -> Path:
     """Write a DataTree as netCDF4, atomically (a temporary file, then a rename)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tree.to_netcdf(tmp, engine=NETCDF_ENGINE)
-        tmp.replace(path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    from mergeirl.io import write_with  # staged with the rest of the infer stage
+
+    return write_with(Path(path), lambda tmp: tree.to_netcdf(tmp, engine=NETCDF_ENGINE))

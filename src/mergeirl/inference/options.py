@@ -17,7 +17,9 @@ from mergeirl.options import OptionError, Options, option
 MODELS = ("thesis", "structured")
 METHODS = ("mcmc", "lw")
 PAIRS = {("thesis", "mcmc"): "mcmc", ("thesis", "lw"): "lw", ("structured", "mcmc"): "structured"}
-DEFAULT_MODEL = "thesis"
+# the structured model converges on the demo (R-hat <= 1.01, ESS >= 400 over every visited
+# state's policy entries); the thesis's stays one --model thesis away
+DEFAULT_MODEL = "structured"
 DEFAULT_METHOD = "mcmc"
 
 PROPOSALS = ("prior", "data")
@@ -119,6 +121,7 @@ class MCMCOptions(ThesisPrior, NUTSOptions):
 
 
 SCALE_MODES = ("fixed", "sample")
+DISPERSIONS = ("estimate", "none")
 WHITEN_DTYPES = ("float64", "float32")
 
 
@@ -140,6 +143,21 @@ class StructuredOptions(NUTSOptions):
                              "(false: u = V - max l, the Bellman optimality form)")
     temper: float = option(1.0, gt=0, le=1, cli=False,
                            help="structured: power of the likelihood (1: the full one)")
+    dispersion: str = option("estimate", choices=DISPERSIONS, cli=False,
+                             help="structured: divide the likelihood's power by the frames' "
+                                  "overdispersion, estimated from the vehicles (estimate; "
+                                  "mergeirl.calibration.dispersion), or treat frames as "
+                                  "independent (none)")
+    compare: bool = option(True, cli=False,
+                           help="structured: compare 1, 2, 3, 4 sections by held-out score "
+                                "(fits at the Laplace mode, no sampling)")
+    phi: float = option(1.0, ge=1, cli=False,
+                        help="structured: the frames' overdispersion that dispersion = "
+                             "\"estimate\" divides the likelihood's power by (set from the "
+                             "frames by infer and evaluate)")
+    values: bool = option(True, cli=False,
+                          help="structured: the look-ahead gamma T V in the logits (false: "
+                               "smooth behaviour cloning, the ablation smooth_bc)")
     ridge: float = option(0.01, gt=0, cli=False,
                           help="structured: the grid field's ridge, relative to a neighbour's "
                                "weight")
@@ -159,7 +177,15 @@ class StructuredOptions(NUTSOptions):
                                                     help="structured: the six scales by hand "
                                                          "instead of empirical Bayes")
 
+    @property
+    def power(self) -> float:
+        """The likelihood's power: ``temper / phi`` with ``dispersion = "estimate"``."""
+        return self.temper / self.phi if self.dispersion == "estimate" else self.temper
+
     def check(self) -> None:
+        if not self.values and self.scales == "sample":
+            raise OptionError("values", "false needs scales = \"fixed\" (smooth_bc samples "
+                                        "only the visited logits)")
         if self.scale_values is not None:
             vals = tuple(float(v) for v in self.scale_values)
             if len(vals) != 6 or not all(v > 0 for v in vals):
@@ -174,17 +200,34 @@ class InferOptions(Options):
     TABLE = "infer"
 
     model: str = option(DEFAULT_MODEL, choices=MODELS, help="reward model")
-    method: str = option(DEFAULT_METHOD, choices=METHODS, help="inference method")
+    method: str = option(DEFAULT_METHOD, choices=METHODS,
+                         help="inference method (lw: the thesis's likelihood weighting, which fits only "
+                              "the thesis's model and so selects it)")
     seed: int = option(0, ge=0, help="random seed")
     lw: LWOptions = option(LWOptions(), cli=False, help="likelihood weighting")
     mcmc: MCMCOptions = option(MCMCOptions(), cli=False, help="NUTS")
     structured: StructuredOptions = option(StructuredOptions(), cli=False,
                                            help="the structured model under NUTS")
+    beside: str = option("", metavar="MODEL,...",
+                         help="also fit these models (by NUTS) to the same sections, for the "
+                              "report's side-by-side comparison; posterior.npz stays the main "
+                              "model's")
 
     def check(self) -> None:
+        if self.method == "lw" and self.model == "structured":
+            # likelihood weighting fits only the thesis's model: method = "lw" selects it
+            object.__setattr__(self, "model", "thesis")
+        bad = [m for m in self.beside_models() if m not in MODELS]
+        if bad:
+            raise OptionError("beside", f"unknown model {bad[0]!r} (models: {', '.join(MODELS)})")
         if (self.model, self.method) not in PAIRS:
             raise OptionError("method", f"model {self.model!r} has no method {self.method!r} "
                                         f"(pairs: {', '.join('/'.join(p) for p in PAIRS)})")
+
+    def beside_models(self) -> tuple[str, ...]:
+        """The models of ``beside`` other than the main one, in order."""
+        names = [m.strip() for m in self.beside.split(",") if m.strip()]
+        return tuple(m for m in dict.fromkeys(names) if m != self.model)
 
     @property
     def table(self) -> str:

@@ -40,6 +40,19 @@ class Posterior(Protocol):
     def arrays(self) -> dict[str, np.ndarray]: ...
 
 
+def write_model_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray,
+                          N: np.ndarray) -> Path:
+    """Write only ``posterior_model-NAME.npz`` of ``result`` (a model fitted beside the main
+    one: the report draws it side by side, nothing else reads it)."""
+    from mergeirl import runfolder as rf
+    from mergeirl.io import save_npz
+
+    arrays = {"method": np.array(result.method), "model": np.array(result.model),
+              **result.arrays(), "bounds": np.asarray(bounds), "counts": np.asarray(N)}
+    light = {k: v for k, v in arrays.items() if not k.endswith("_draws")}
+    return save_npz(Path(run) / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz", **light)
+
+
 def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N: np.ndarray,
                     n_traj: np.ndarray, extra: dict[str, Any] | None = None,
                     vehicles: Any = None) -> dict[str, Any]:
@@ -52,7 +65,7 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
     whether they still match the run.
     """
     from mergeirl import runfolder as rf
-    from mergeirl.io import save_npz, write_json
+    from mergeirl.io import remove, save_npz, write_json
 
     run = Path(run)
     summary = result.summary()
@@ -76,7 +89,7 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
                                       "seed": int(summary.get("seed", 0))})
         netcdf.write(nc, tree)
     elif nc.exists():
-        nc.unlink()  # a sampler's file would not describe this result
+        remove(nc)  # a sampler's file would not describe this result (staged)
     write_json(run / rf.SUMMARY_JSON, summary)
     return {**summary, "posterior": str(run / rf.POSTERIOR_NPZ)}
 

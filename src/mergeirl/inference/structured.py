@@ -406,19 +406,24 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
     B = np.stack(parts)
     del parts
     H = blocks["H"]
+    # values off (smooth_bc): sigma_V = tau_V = 0, V's two variance patterns drop out
+    first = 0 if options.values else 2
+    B = B[first:]
     if options.scale_values is not None:
-        scales = np.asarray(options.scale_values, dtype=np.float64)
+        scales = np.asarray(options.scale_values, dtype=np.float64)[first:]
         scales_sd = np.full(scales.size, np.nan)
-        hstar = posterior_mode(n, H, np.tensordot(scales**2, B, axes=1), options.temper)[0]
+        hstar = posterior_mode(n, H, np.tensordot(scales**2, B, axes=1), options.power)[0]
     else:
-        scales, scales_sd, hstar = empirical_bayes(B, n, H, options.temper, options.scale_prior,
+        scales, scales_sd, hstar = empirical_bayes(B, n, H, options.power, options.scale_prior,
                                                    options.eb_maxiter)
-    Sig = np.tensordot(scales**2, B, axes=1)
+    scales = np.concatenate([np.zeros(first), scales])
+    scales_sd = np.concatenate([np.full(first, np.nan), scales_sd])
+    Sig = np.tensordot(scales[first:] ** 2, B, axes=1)
     del B
     Q = sla.cho_solve((_chol(Sig), True), np.eye(si.size))
     Q = 0.5 * (Q + Q.T)
     ll, _, F = loglik_parts(hstar.reshape(-1, K), n, H)
-    Ft = options.temper * F
+    Ft = options.power * F
     L = _chol(_blockdiag(Ft) + Q)
     M_white = sla.solve_triangular(L, np.eye(si.size), lower=True).T
     vis = mi * (S * K) + si
@@ -426,15 +431,17 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
            "n_gap": np.int64(ss.n_gap), "n_relvel": np.int64(ss.n_relvel),
            "vis_m": vis_m, "vis_s": vis_s, "n": n, "vis": vis,
            "scales": scales, "scales_sd": scales_sd, "hstar": hstar, "M_white": M_white,
-           "g": Q @ hstar, "Ftemp": Ft, "ll_star": np.float64(options.temper * ll),
+           "g": Q @ hstar, "Ftemp": Ft, "ll_star": np.float64(options.power * ll),
            "quad_star": np.float64(0.5 * hstar @ Q @ hstar)}
     out.update({k: v for k, v in blocks.items()})
     return out
 
 
-def conditional(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def conditional(data: dict[str, np.ndarray], mean_only: bool = False
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rest indices, W, S) with ``y_rest | h_vis ~ N(W h_vis, S S^T)`` (exact Gaussian
-    conditioning of the prior; the likelihood does not involve y_rest)."""
+    conditioning of the prior; the likelihood does not involve y_rest).  ``mean_only``
+    skips S (an empty array): the conditional mean needs only W."""
     M, S, A = data["N"].shape
     Syy = joint_covariance(data, data["scales"] ** 2, M)
     vis_y = M * S + data["vis"]
@@ -443,6 +450,8 @@ def conditional(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np
     Srv = Syy[np.ix_(rest, vis_y)]
     Lv = _chol(Svv)
     W = sla.cho_solve((Lv, True), Srv.T).T
+    if mean_only:
+        return rest, W, np.empty((rest.size, 0))
     Crr = Syy[np.ix_(rest, rest)] - W @ Srv.T
     w, U = np.linalg.eigh(0.5 * (Crr + Crr.T))
     return rest, W, U * np.sqrt(np.clip(w, 0.0, None))
@@ -496,7 +505,7 @@ def _build_sampled(data: dict[str, np.ndarray], options: StructuredOptions) -> D
     nxt, prob = jnp.asarray(data["nxt"]), jnp.asarray(data["prob"])
     Hj, n = jnp.asarray(data["H"]), jnp.asarray(data["n"])
     vm, vs = jnp.asarray(data["vis_m"]), jnp.asarray(data["vis_s"])
-    gamma, temper, sp = float(data["gamma"]), float(options.temper), float(options.scale_prior)
+    gamma, temper, sp = float(data["gamma"]), float(options.power), float(options.scale_prior)
 
     def fields(p: Any) -> tuple[Any, Any]:
         sc = jnp.exp(p["log_scale"])
@@ -557,7 +566,7 @@ def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
     hstar = jnp.asarray(data["hstar"])
     g = jnp.asarray(data["g"])
     Ft = jnp.asarray(data["Ftemp"])
-    temper = float(options.temper)
+    temper = float(options.power)
     C = int(data["n"].shape[0])
     const = float(data["quad_star"])
 
@@ -615,6 +624,20 @@ def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
         return out
 
     return Density(potential=potential, init=init, derive=derive, scale_names=())
+
+
+def laplace_policy(data: dict[str, np.ndarray], soft: bool = True) -> np.ndarray:
+    """The policy (M, S, A) at the Laplace mode: ``h_vis = h*`` and the rest at its
+    conditional mean ``W h*`` -- no sampling (the model comparison's cheap fit)."""
+    M, S, A = data["N"].shape
+    K = A - 1
+    rest, W, _ = conditional(data, mean_only=True)
+    y = np.empty(M * S + M * S * K)
+    y[M * S + data["vis"]] = data["hstar"]
+    y[rest] = W @ data["hstar"]
+    V = y[:M * S].reshape(1, M, S)
+    h = y[M * S:].reshape(1, M, S, K)
+    return policy_and_reward(V - V.mean(axis=-1, keepdims=True), h, data, soft)[1][0]
 
 
 # ------------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from mergeirl import provenance
 from mergeirl.errors import InputError
 from mergeirl.io import read_json, write_bytes, write_text
 from mergeirl.options import Options, option
@@ -35,6 +36,7 @@ from mergeirl.runfolder import (
     SUMMARY_JSON,
     TRAJECTORIES,
     load_bounds,
+    load_road,
     load_trajectories,
     require_run,
 )
@@ -124,6 +126,7 @@ class ReportOptions(Options):
                                             "the one holding 640 ft)")
 
 
+@provenance.stage("report", ReportOptions)
 def report_run(run: Path | str, *, options: ReportOptions | None = None, progress: bool = True,
                **overrides: Any) -> Path:
     """Write ``report.html`` (and the PNGs beside it) for the run folder; return its path.
@@ -184,15 +187,20 @@ def report_run(run: Path | str, *, options: ReportOptions | None = None, progres
     elif traj is not None:
         from mergeirl.sections import road_profile
 
-        prof = road_profile(traj["y"].to_numpy(), traj["vel"].to_numpy(), traj["accel"].to_numpy())
+        prof = road_profile(traj["y"].to_numpy(), traj["vel"].to_numpy(), traj["accel"].to_numpy(),
+                            road=load_road(run))
         profile = {c: prof[c].to_numpy(dtype=float) for c in prof.columns}
     if profile is not None:
         raw = sections.get("raw_bounds") if sections else None
+        change = sections.get("change_view") if sections else None
         body += fig(F.road_profile(profile["y"], profile["vel"], profile["accel"], bounds,
-                                   np.asarray(raw) if raw else None),
+                                   np.asarray(raw) if raw else None, change),
                     "fig3_4_road_profile", "Fig 3.4",
                     "Mean velocity and mean acceleration of car A along the road; vertical lines "
-                    "are the section bounds.")
+                    "are the section bounds."
+                    + (" Bottom: each bin's distance (Eq 3.1) from its neighbouring bins and "
+                       "its noise band under vehicle resampling; a distance above the band "
+                       "(dots) is a change of behaviour." if change else ""))
     else:
         body += H.note("No road profile: neither sections.json nor trajectories.parquet is present.")
     blocks.append(("sections", "Task sections (Ch. 3)", body))
@@ -296,6 +304,19 @@ def report_run(run: Path | str, *, options: ReportOptions | None = None, progres
     blocks.append(("diagnostics", "Inference diagnostics", body))
     body = _evaluation(evaluation) if evaluation else H.note(
         "No evaluation.json: run `mergeirl evaluate` for held-out scores.")
+    if evaluation and evaluation.get("curve"):
+        body += fig(F.learning_curve(evaluation["curve"]), "learning_curve", "Learning curve",
+                    "Every model trained on 2, 5, 10, 25 and 100% of the training vehicles and "
+                    "scored on the same held-out vehicles (log-likelihood per step, +-2 "
+                    "standard errors over vehicles).  Where data are thin a model that "
+                    "generalises stays close to the truth; counting (bc) falls away.")
+    cal = (evaluation or {}).get("calibration") or {}
+    if any(e.get("coverage_90") is not None for e in (cal.get("by_model") or {}).values()):
+        body += fig(F.calibration(cal["by_model"]), "calibration", "Calibration",
+                    "Coverage of each sampled model's central 50% and 90% posterior predictive "
+                    f"intervals for the action frequencies and P(brake) of held-out cells "
+                    f"(at least {H.fmt(cal.get('min_frames', 20))} frames; dashed: nominal), "
+                    "and the randomised PIT histogram of the lead model (flat: calibrated).")
     blocks.append(("evaluation", "Held-out evaluation", body))
     if (run / CONFIG_TOML).exists():
         blocks.append(("config", "Configuration", f"<pre>{H.esc((run / CONFIG_TOML).read_text())}</pre>"))
@@ -388,6 +409,37 @@ def _evaluation(ev: dict[str, Any]) -> str:
            f"method {H.esc(ev.get('method', '?'))}.</p>")
     out += H.table(["model", "log-likelihood per step", "accuracy", "steps"],
                    [(k, v, acc.get(k), steps.get(k)) for k, v in held.items()])
+    cv = ev.get("cv")
+    if isinstance(cv, dict) and cv.get("scores"):
+        paired = cv.get("paired") or {}
+        out += (f"<h3>Models on the same held-out vehicles ({H.fmt(cv.get('folds'))} "
+                f"fold(s))</h3>")
+        out += H.table(
+            ["model", "log-lik per step", "se", f"minus {cv.get('best_baseline', 'baseline')}",
+             "paired se"],
+            [(k, v.get("loglik"), v.get("se"), (paired.get(k) or {}).get("diff"),
+              (paired.get(k) or {}).get("se")) for k, v in cv["scores"].items()],
+            caption="standard errors over held-out vehicles; paired: the per-vehicle "
+                    "difference against the best behaviour-cloning baseline")
+    unseen = ev.get("unseen_cells")
+    if isinstance(unseen, dict) and unseen.get("scores"):
+        out += (f"<h3>Unseen cells ({H.fmt(unseen.get('cells_removed'))} of "
+                f"{H.fmt(unseen.get('cells_visited'))} visited cells removed from training; "
+                f"{H.fmt(unseen.get('heldout_frames'))} held-out frames)</h3>")
+        out += H.table(["model", "log-lik per step", "se"],
+                       [(k, v.get("loglik"), v.get("se")) for k, v in unseen["scores"].items()])
+    cal = ev.get("calibration")
+    if isinstance(cal, dict) and cal.get("model"):
+        rows = [(name, e.get("coverage_50"), e.get("coverage_90"), e.get("brake_coverage_90"),
+                 (e.get("persistence") or {}).get("observed"),
+                 (e.get("persistence") or {}).get("implied"),
+                 (e.get("loo") or {}).get("elpd_loo"), (e.get("loo") or {}).get("pareto_k_max"))
+                for name, e in (cal.get("by_model") or {}).items()]
+        out += "<h3>Calibration</h3>" + H.table(
+            ["model", "coverage 50%", "coverage 90%", "P(brake) 90%", "keeps action (data)",
+             "keeps action (model)", "PSIS-LOO elpd", "max Pareto k"], rows,
+            caption=f"cells with at least {H.fmt(cal.get('min_frames', 20))} held-out frames; "
+                    f"overdispersion phi = {H.fmt(cal.get('phi'))}")
     truth = ev.get("truth")
     if isinstance(truth, dict):
         pe = truth.get("policy_error") or {}

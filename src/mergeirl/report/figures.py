@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -62,18 +63,37 @@ def png_bytes(fig: Figure, dpi: int = 110) -> bytes:
 
 
 def road_profile(y: np.ndarray, vel: np.ndarray, accel: np.ndarray, bounds: np.ndarray,
-                 raw_bounds: np.ndarray | None = None) -> Figure:
+                 raw_bounds: np.ndarray | None = None,
+                 change: dict[str, Any] | None = None) -> Figure:
     """Fig 3.4: mean velocity and mean acceleration of car A along the road, with the
-    section bounds (solid; the raw split-merge bounds dashed, when given)."""
-    fig = Figure(figsize=(9, 5.5))
-    ax_v, ax_a = fig.subplots(2, 1, sharex=True)
+    section bounds (solid; the raw split-merge bounds dashed, when given).  With ``change``
+    (``sections.json``'s ``change_view``: ``y``, ``distance``, ``band``) a third panel shows
+    each bin's Eq 3.1 distance from its neighbours and its vehicle-resampling noise band,
+    so that one sees whether the bounds sit where behaviour changes."""
+    fig = Figure(figsize=(9, 7.5 if change else 5.5))
+    axes = fig.subplots(3 if change else 2, 1, sharex=True)
+    ax_v, ax_a = axes[0], axes[1]
     ax_v.plot(y, vel, color="tab:blue", lw=1)
     ax_v.set_ylabel("mean velocity (ft/s)")
     ax_a.plot(y, accel, color="tab:red", lw=1)
     ax_a.axhline(0.0, color="0.6", lw=0.5)
     ax_a.set_ylabel("mean acceleration (ft/s$^2$)")
-    ax_a.set_xlabel("road position y (ft)")
-    for ax in (ax_v, ax_a):
+    if change:
+        ax_c = axes[2]
+        cy = np.asarray(change["y"], dtype=float)
+        dist = np.asarray([np.nan if v is None else v for v in change["distance"]], dtype=float)
+        band = np.asarray([np.nan if v is None else v for v in change["band"]], dtype=float)
+        ax_c.fill_between(cy, 0.0, band, color="0.85", step="mid",
+                          label=f"noise band ({100 * change.get('level', 0.95):g}% of vehicle "
+                                f"resampling)")
+        ax_c.step(cy, dist, where="mid", color="tab:purple", lw=1.2,
+                  label="distance from the neighbouring bins (Eq 3.1)")
+        above = dist > band
+        ax_c.plot(cy[above], dist[above], "o", color="tab:purple", ms=3)
+        ax_c.set_ylabel(f"change per {change.get('bin_ft', 50):g} ft")
+        ax_c.legend(fontsize=7, loc="upper left", frameon=False)
+    axes[-1].set_xlabel("road position y (ft)")
+    for ax in axes:
         if raw_bounds is not None:
             for x in np.asarray(raw_bounds)[1:, 0]:
                 ax.axvline(x, color="0.5", ls="--", lw=0.6, alpha=0.6)
@@ -81,7 +101,7 @@ def road_profile(y: np.ndarray, vel: np.ndarray, accel: np.ndarray, bounds: np.n
             ax.axvline(x, color="black", lw=1.2)
     ax_v.set_title("Fig 3.4: lane-6 profile along the road (solid: section bounds"
                    + ("; dashed: before adjustment)" if raw_bounds is not None else ")"), fontsize=9)
-    fig.subplots_adjust(left=0.09, right=0.98, top=0.93, bottom=0.1, hspace=0.08)
+    fig.subplots_adjust(left=0.09, right=0.98, top=0.94, bottom=0.08, hspace=0.08)
     return fig
 
 
@@ -276,4 +296,69 @@ def rank_plots(trace: np.ndarray, labels: Sequence[str], rhat: Sequence[float],
     fig.suptitle("Rank plots of the policy entries with the largest R-hat (flat = mixing)",
                  fontsize=9)
     fig.subplots_adjust(left=0.04, right=0.99, top=0.86, bottom=0.08, wspace=0.15, hspace=0.6)
+    return fig
+
+
+def learning_curve(curve: Sequence[dict[str, Any]],
+                   order: Sequence[str] = ("truth", "structured", "smooth_bc", "thesis", "bc",
+                                           "bc_pooled", "uniform")) -> Figure:
+    """Held-out log-likelihood per step against the number of training vehicles, every model
+    with +-2 standard errors over held-out vehicles (issue 15's learning curve)."""
+    fig = Figure(figsize=(7.5, 4.2))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.array([row["vehicles"] for row in curve], dtype=float)
+    names = [n for n in order if n in curve[0]["scores"]] + [
+        n for n in curve[0]["scores"] if n not in order]
+    for k, name in enumerate(names):
+        y = np.array([row["scores"][name]["loglik"] for row in curve], dtype=float)
+        se = np.array([row["scores"][name]["se"] or 0.0 for row in curve], dtype=float)
+        style: dict[str, Any] = {"truth": {"color": "k", "ls": "--"},
+                                 "uniform": {"color": "0.6", "ls": ":"}}.get(
+            name, {})
+        ax.errorbar(x * (1 + 0.015 * (k - len(names) / 2)), y, yerr=2 * se, marker="o", ms=3,
+                    capsize=2, label=name, **style)
+    ax.set_xscale("log")
+    ax.set_xlabel("training vehicles")
+    ax.set_ylabel("held-out log-likelihood per step")
+    lo = min(row["scores"][n]["loglik"] for row in curve for n in names if n != "uniform")
+    hi = max(row["scores"][n]["loglik"] for row in curve for n in names)
+    ax.set_ylim(lo - 0.1 * (hi - lo + 1e-9), hi + 0.1 * (hi - lo + 1e-9))
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("Learning curve (error bars: 2 standard errors over held-out vehicles)",
+                 fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def calibration(by_model: dict[str, dict[str, Any]]) -> Figure:
+    """Left: each sampled model's coverage of its central 50% and 90% posterior predictive
+    intervals on held-out cells against the nominal levels; right: the lead model's
+    randomised PIT histogram (flat when calibrated)."""
+    fig = Figure(figsize=(8.5, 3.4))
+    FigureCanvasAgg(fig)
+    ax, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    sampled = [(n, e) for n, e in by_model.items() if e.get("coverage_90") is not None]
+    w = 0.8 / max(len(sampled), 1)
+    for k, (name, e) in enumerate(sampled):
+        vals = [e["coverage_50"], e["coverage_90"], e["brake_coverage_50"], e["brake_coverage_90"]]
+        ax.bar(np.arange(4) + (k - (len(sampled) - 1) / 2) * w, vals, width=w, label=name)
+    for j, level in enumerate((0.5, 0.9, 0.5, 0.9)):
+        ax.hlines(level, j - 0.45, j + 0.45, color="k", ls="--", lw=1)
+    ax.set_xticks(range(4), ["actions 50%", "actions 90%", "P(brake) 50%", "P(brake) 90%"],
+                  fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("coverage on held-out cells")
+    ax.legend(fontsize=7)
+    if sampled:
+        name, e = sampled[0]
+        h = np.asarray(e.get("pit_histogram") or [], dtype=float)
+        if h.size:
+            ax2.bar((np.arange(h.size) + 0.5) / h.size, h / h.sum() * h.size, width=1 / h.size,
+                    color="C0", edgecolor="w")
+            ax2.axhline(1.0, color="k", ls="--", lw=1)
+        ax2.set_title(f"{name}: PIT of the held-out frequencies", fontsize=9)
+        ax2.set_xlabel("randomised PIT")
+        ax2.set_ylabel("density")
+    fig.tight_layout()
     return fig

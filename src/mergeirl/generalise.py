@@ -1,0 +1,340 @@
+"""Where IRL must beat counting: the models compared, learning curves, unseen cells, calibration.
+
+A user fits an IRL model instead of counting actions per state because rewards generalise:
+preferences learned where data are plentiful should predict what drivers do where data are
+thin or absent, and the posterior should say how sure it is.  This module measures that,
+every score on held-out *vehicles* with its standard error over vehicles
+(:mod:`mergeirl.scoring`):
+
+* the models (:data:`MODELS`): ``structured`` (the value-space model,
+  :mod:`mergeirl.inference.structured`), ``smooth_bc`` (the same smooth pooled prior on the
+  logits with the values switched off: what the IRL part adds), ``thesis`` (the thesis's
+  model by NUTS, posterior mean) and ``thesis_lw`` (by likelihood weighting), ``bc``
+  (behaviour cloning per section, its Dirichlet smoothing tuned by cross-validation on the
+  training vehicles), ``bc_pooled`` (the same over the whole road), ``uniform``; and with
+  a simulator's truth, ``truth``;
+* :func:`learning_curve`: every model trained on 2, 5, 10, 25 and 100% of the training
+  vehicles (nested, seeded subsets), scored on the same held-out vehicles;
+* :func:`unseen_cells`: a seeded 10% of the visited (section, state) cells removed from
+  training, the held-out frames in them scored;
+* :func:`cross_validate`: K folds by vehicle;
+* calibration (:mod:`mergeirl.calibration`) of every sampled model.
+
+Every posterior predictive is the posterior mean policy (the MAP of the structured model
+scores worse than behaviour cloning where data are thin; its posterior mean does not).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mergeirl import calibration, scoring
+from mergeirl.errors import InputError
+from mergeirl.mdp import MDP
+from mergeirl.tasks import check_bounds, section_of, task_counts, whole_road
+
+#: every model the comparison can fit, in the order of evaluation.json
+MODELS = ("structured", "smooth_bc", "thesis", "thesis_lw", "bc", "bc_pooled", "uniform")
+#: the default set (likelihood weighting is the reference for speed, not for prediction)
+DEFAULT_MODELS = ("structured", "smooth_bc", "thesis", "bc", "bc_pooled", "uniform")
+BASELINES = ("bc", "bc_pooled")
+CURVE_FRACTIONS = (0.02, 0.05, 0.1, 0.25, 1.0)
+UNSEEN_SHARE = 0.1
+# (model, method, fixed options) of the IRL entries
+IRL = {"structured": ("structured", "mcmc", {}),
+       "smooth_bc": ("structured", "mcmc", {"values": False}),
+       "thesis": ("thesis", "mcmc", {}),
+       "thesis_lw": ("thesis", "lw", {})}
+LOO_DRAWS = 250  # per chain, for PSIS-LOO by vehicle
+
+
+def parse_models(text: str | Sequence[str]) -> tuple[str, ...]:
+    """``"structured,bc"`` -> ('structured', 'bc'); unknown names raise InputError."""
+    names = [p.strip() for p in text.split(",")] if isinstance(text, str) else list(text)
+    names = [n for n in names if n]
+    bad = [n for n in names if n not in MODELS]
+    if bad or not names:
+        raise InputError(f"models: must be a comma-separated list of {', '.join(MODELS)}, "
+                         f"got {text!r}")
+    return tuple(dict.fromkeys(names))
+
+
+@dataclass(frozen=True)
+class Fitted:
+    """One model fitted on training vehicles: its predictive policy (M, S, A) on ``bounds``,
+    its posterior draws of the policy (chains, draws, M, S, A) where sampled, and notes."""
+
+    policy: np.ndarray
+    bounds: np.ndarray
+    draws: np.ndarray | None = None
+    seconds: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+Fitter = Callable[..., Any]
+
+
+def _say(progress: bool, msg: str) -> None:
+    if progress:
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+
+
+def irl_options(name: str, settings: dict[str, dict[str, Any]], draws: int = 0
+                ) -> tuple[str, str, dict[str, Any]]:
+    """(model, method, fit options) of IRL entry ``name``: ``settings[name]`` (e.g. the run's
+    recorded settings), the entry's fixed options, and ``draws`` per chain when > 0."""
+    model, method, fixed = IRL[name]
+    opts = {**settings.get(name, {}), **fixed}
+    if draws > 0 and method == "mcmc":
+        opts["draws"] = int(draws)
+    return model, method, opts
+
+
+def fit_irl(fitter: Fitter, model: str, method: str, train: pd.DataFrame, mdp: MDP,
+            bounds: np.ndarray, options: dict[str, Any], *, seed: int, progress: bool) -> Any:
+    """Fit an IRL model to the training frames, applying the structured model's estimated
+    overdispersion (``dispersion = "estimate"``: temper / phi, phi from these frames)."""
+    S, A = mdp.n_states, mdp.n_actions
+    N, n_traj = task_counts(train, bounds, S, A)
+    opts = dict(options)
+    opts.pop("seed", None)
+    opts.pop("progress", None)
+    note: dict[str, Any] = {}
+    if model == "structured" and opts.get("dispersion", "estimate") == "estimate":
+        disp = calibration.dispersion(train, bounds, S, A)
+        opts["phi"] = disp["phi"]
+        note = {"dispersion": disp, "power": float(opts.get("temper", 1.0)) / disp["phi"]}
+    result = fitter(method, N, n_traj, mdp, model=model, seed=seed, progress=progress, **opts)
+    if note:
+        try:
+            object.__setattr__(result, "_dispersion", note)
+        except (AttributeError, TypeError):
+            pass
+    return result
+
+
+def _draws_of(result: Any) -> np.ndarray | None:
+    d = getattr(result, "policy_draws", None)
+    if d is None:
+        return None
+    d = np.asarray(d)
+    return d if d.ndim == 5 else None
+
+
+def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str], *,
+               fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
+               draws: int = 0, progress: bool = False, reuse: dict[str, Fitted] | None = None
+               ) -> dict[str, Fitted]:
+    """Fit each model of ``names`` on ``train`` (frames with y, state, action, vehicle,
+    trajectory); ``reuse`` supplies fits already made on the same frames."""
+    b = check_bounds(bounds)
+    S, A = mdp.n_states, mdp.n_actions
+    road = whole_road((float(b[0, 0]), float(b[-1, 1])))
+    out: dict[str, Fitted] = {}
+    N, _ = task_counts(train, b, S, A)
+    for name in names:
+        if reuse and name in reuse:
+            out[name] = reuse[name]
+            continue
+        t0 = time.perf_counter()
+        if name == "uniform":
+            out[name] = Fitted(np.full((b.shape[0], S, A), 1.0 / A), b)
+        elif name in ("bc", "bc_pooled"):
+            bb = b if name == "bc" else road
+            tuned = scoring.tune_smoothing(train, bb, S, A, seed=seed)
+            Nb = N if name == "bc" else task_counts(train, bb, S, A)[0]
+            out[name] = Fitted(scoring.bc_policy(Nb, tuned["smoothing"]), bb,
+                               seconds=time.perf_counter() - t0, info=tuned)
+        else:
+            model, method, opts = irl_options(name, settings, draws)
+            _say(progress, f"evaluate: fitting {name} ({model}, {method}) on "
+                           f"{train['vehicle'].nunique()} vehicles")
+            res = fit_irl(fitter, model, method, train, mdp, b, opts, seed=seed,
+                          progress=progress)
+            info = dict(getattr(res, "_dispersion", {}))
+            summary = getattr(res, "summary", None)
+            if callable(summary):
+                s = summary()
+                info["diagnostics"] = s.get("diagnostics")
+                if "scales" in s:
+                    info["scales"] = s["scales"]
+            out[name] = Fitted(np.asarray(res.policy_mean), b, _draws_of(res),
+                               time.perf_counter() - t0, info)
+    return out
+
+
+def per_vehicle(fits: dict[str, Fitted], test: pd.DataFrame, vehicles: np.ndarray,
+                truth: dict[str, np.ndarray] | None = None
+                ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each model's per-vehicle (summed log-likelihood, frames) on ``test``."""
+    out = {name: scoring.by_vehicle(f.policy, test, f.bounds, vehicles) for name, f in fits.items()}
+    if truth is not None:
+        out["truth"] = scoring.by_vehicle(truth["policies"], test, truth["bounds"], vehicles)
+    return out
+
+
+def _frames_on(frames: pd.DataFrame, bounds: np.ndarray) -> pd.DataFrame:
+    """The frames inside the span of ``bounds`` (so that every model scores the same ones)."""
+    y = frames["y"].to_numpy()
+    return frames.loc[(y >= bounds[0, 0]) & (y < bounds[-1, 1])]
+
+
+def policy_errors(fits: dict[str, Fitted], truth: dict[str, np.ndarray], frames: pd.DataFrame
+                  ) -> dict[str, float]:
+    """Visit-weighted Hellinger distance of each model's policy from the truth's (Eq 3.1)."""
+    return {name: scoring.policy_error(f.policy, f.bounds, truth["policies"], truth["bounds"], frames)
+            for name, f in fits.items()}
+
+
+def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
+                   names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
+                   seed: int = 0, draws: int = 0, fractions: Sequence[float] = CURVE_FRACTIONS,
+                   truth: dict[str, np.ndarray] | None = None,
+                   full: dict[str, Fitted] | None = None, progress: bool = False
+                   ) -> list[dict[str, Any]]:
+    """Scores of every model trained on nested, seeded fractions of the training vehicles,
+    all on the same held-out vehicles; ``full`` are the fits on every training vehicle."""
+    b = check_bounds(bounds)
+    test = _frames_on(test, b)
+    vehicles = np.unique(test["vehicle"].to_numpy())
+    train_ids = np.unique(train["vehicle"].to_numpy())
+    order = np.random.default_rng([seed, 15]).permutation(train_ids)
+    out = []
+    for frac in fractions:
+        if not 0 < frac <= 1:
+            raise InputError(f"curve fractions must be in (0, 1], got {frac}")
+        n = int(np.clip(np.ceil(frac * train_ids.size), 2, train_ids.size))
+        sub = train.loc[np.isin(train["vehicle"].to_numpy(), order[:n])]
+        _say(progress, f"evaluate: learning curve at {frac:g} ({n} training vehicles)")
+        fits = fit_models(sub, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
+                          draws=draws, progress=progress,
+                          reuse=full if n == train_ids.size else None)
+        table = scoring.score_table(per_vehicle(fits, test, vehicles, truth), BASELINES)
+        row: dict[str, Any] = {"fraction": float(frac), "vehicles": n,
+                               "frames": int(len(sub)), **table}
+        if truth is not None:
+            row["policy_error"] = policy_errors(fits, truth, sub)
+        out.append(row)
+    return out
+
+
+def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
+                 names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
+                 seed: int = 0, draws: int = 0, share: float = UNSEEN_SHARE,
+                 truth: dict[str, np.ndarray] | None = None, progress: bool = False
+                 ) -> dict[str, Any]:
+    """Remove a seeded ``share`` of the visited (section, state) cells from training, fit
+    every model, and score the held-out frames in the removed cells."""
+    b = check_bounds(bounds)
+    S = mdp.n_states
+    cell_tr = section_of(train["y"].to_numpy(), b) * S + train["state"].to_numpy()
+    cell_tr = np.where(section_of(train["y"].to_numpy(), b) >= 0, cell_tr, -1)
+    visited = np.unique(cell_tr[cell_tr >= 0])
+    k = max(1, int(round(share * visited.size)))
+    removed = np.sort(np.random.default_rng([seed, 16]).choice(visited, size=k, replace=False))
+    kept = train.loc[~np.isin(cell_tr, removed)]
+    m_te = section_of(test["y"].to_numpy(), b)
+    cell_te = np.where(m_te >= 0, m_te * S + test["state"].to_numpy(), -1)
+    scored = test.loc[np.isin(cell_te, removed)]
+    vehicles = np.unique(scored["vehicle"].to_numpy())
+    _say(progress, f"evaluate: unseen cells ({k} of {visited.size} removed)")
+    fits = fit_models(kept, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
+                      draws=draws, progress=progress)
+    table = scoring.score_table(per_vehicle(fits, scored, vehicles, truth), BASELINES)
+    return {"cells_removed": int(k), "cells_visited": int(visited.size),
+            "removed": [[int(c // S), int(c % S)] for c in removed],
+            "heldout_frames": int(len(scored)), "share": share, **table}
+
+
+def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str], *,
+                   folds: int, fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
+                   draws: int = 0, truth: dict[str, np.ndarray] | None = None,
+                   progress: bool = False) -> dict[str, Any]:
+    """K-fold cross-validation by vehicle: every vehicle is held out once, and the scores
+    pool every vehicle's held-out log-likelihood."""
+    b = check_bounds(bounds)
+    frames = _frames_on(traj, b)
+    vehicles = np.unique(frames["vehicle"].to_numpy())
+    fold_of = scoring.vehicle_folds(vehicles, folds, seed)
+    fold = fold_of[np.searchsorted(vehicles, frames["vehicle"].to_numpy())]
+    pooled: dict[str, list[np.ndarray]] = {}
+    for f in range(folds):
+        _say(progress, f"evaluate: fold {f + 1} of {folds}")
+        fits = fit_models(frames.loc[fold != f], mdp, b, names, fitter=fitter,
+                          settings=settings, seed=seed, draws=draws, progress=progress)
+        pv = per_vehicle(fits, frames.loc[fold == f], vehicles, truth)
+        for name, (ll, n) in pv.items():
+            pooled.setdefault(name + ":ll", []).append(ll)
+            pooled.setdefault(name + ":n", []).append(n)
+    table = {name.split(":")[0]: (np.sum(pooled[name], axis=0),
+                                  np.sum(pooled[name.replace(":ll", ":n")], axis=0))
+             for name in pooled if name.endswith(":ll")}
+    return {"folds": folds, **scoring.score_table(table, BASELINES)}
+
+
+def brake_actions(mdp: MDP) -> np.ndarray:
+    """The actions whose acceleration interval lies below zero (car A brakes)."""
+    ss = mdp.statespace
+    return np.nonzero(ss.action_center(np.arange(ss.n_actions)) < 0)[0]
+
+
+def vehicle_loglik_draws(draws: np.ndarray, bounds: np.ndarray, frames: pd.DataFrame,
+                         max_draws: int = LOO_DRAWS) -> np.ndarray:
+    """Per-draw, per-vehicle log-likelihood (chains, draws, V) of ``frames`` under policy
+    draws (chains, draws, M, S, A); at most ``max_draws`` evenly spaced draws per chain."""
+    C, D, M, S, A = draws.shape
+    keep_d = np.unique(np.linspace(0, D - 1, min(D, max_draws)).astype(np.int64))
+    m = section_of(frames["y"].to_numpy(), bounds)
+    on = m >= 0
+    veh = frames["vehicle"].to_numpy()[on]
+    vehicles, vi = np.unique(veh, return_inverse=True)
+    flat = (m[on] * S + frames["state"].to_numpy()[on].astype(np.int64)) * A + \
+        frames["action"].to_numpy()[on].astype(np.int64)
+    pairs, count = np.unique(np.stack([vi, flat]), axis=1, return_counts=True)
+    logp = np.log(np.maximum(draws[:, keep_d].reshape(C, keep_d.size, -1)[:, :, pairs[1]]
+                             .astype(np.float64), 1e-300))
+    out = np.zeros((C, keep_d.size, vehicles.size))
+    for c in range(C):
+        out[c] = (logp[c] * count) @ _indicator(pairs[0], vehicles.size)
+    return out
+
+
+def _indicator(idx: np.ndarray, n: int) -> Any:
+    from scipy import sparse
+
+    return sparse.csr_matrix((np.ones(idx.size), (np.arange(idx.size), idx)),
+                             shape=(idx.size, n))
+
+
+def calibrate(fits: dict[str, Fitted], train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, *,
+              seed: int = 0, loo: bool = True) -> dict[str, Any]:
+    """Coverage, persistence and (for the structured model) PSIS-LOO of every sampled model
+    on the held-out vehicles; the first of structured, thesis, smooth_bc leads the block."""
+    brake = brake_actions(mdp)
+    by_model: dict[str, Any] = {}
+    for name, f in fits.items():
+        entry: dict[str, Any] = {"persistence": calibration.persistence(f.policy, f.bounds, test)}
+        if f.draws is not None:
+            phi = float(f.info.get("dispersion", {}).get("phi", 1.0))
+            D = f.draws.shape[0] * f.draws.shape[1]
+            entry.update(calibration.coverage(f.draws.reshape(D, *f.draws.shape[2:]), f.bounds,
+                                              test, phi=phi, brake_actions=brake, seed=seed))
+            if loo and name == "structured":
+                entry["loo"] = calibration.loo(vehicle_loglik_draws(f.draws, f.bounds, train))
+        by_model[name] = entry
+    lead = next((n for n in ("structured", "thesis", "smooth_bc")
+                 if n in by_model and "coverage_90" in by_model[n]), None)
+    out: dict[str, Any] = {"model": lead, "by_model": by_model}
+    if lead is not None:
+        e = by_model[lead]
+        out.update({k: e.get(k) for k in ("coverage_50", "coverage_90", "brake_coverage_50",
+                                          "brake_coverage_90", "cells", "phi")})
+    return out

@@ -1,0 +1,107 @@
+"""The models compared on the same held-out vehicles: cv, learning curve, unseen cells, calibration."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mergeirl import evaluate as ev
+from mergeirl import generalise as gen
+from mergeirl.errors import InputError
+from mergeirl.io import write_json
+
+
+class _Fitter:
+    """A stand-in for mergeirl.inference.fit: smoothed counts, with fake posterior draws."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, method, N, n_traj, mdp, **options):
+        self.calls.append({"method": method, "N": N, "options": options})
+        p = ev.empirical_policy(N, 0.5)
+        rng = np.random.default_rng(len(self.calls))
+        # (2 chains, 20 draws): the policy, jittered
+        noise = rng.gamma(200.0, size=(2, 20, *p.shape))
+        draws = p * noise / (p * noise).sum(-1, keepdims=True)
+        return SimpleNamespace(policy=p, policy_mean=p, policy_draws=draws,
+                               summary=lambda: {"method": method, "diagnostics": {}})
+
+
+@pytest.fixture()
+def run(tmp_path, make_synthetic_run):
+    made = make_synthetic_run(tmp_path, n_vehicles=60, frames=120)
+    truth = tmp_path / "truth.json"
+    write_json(truth, {"bounds": made["truth"]["bounds"], "policies": made["truth"]["policies"]})
+    return tmp_path, truth, made
+
+
+def test_comparison_blocks_follow_the_contract(run, monkeypatch):
+    path, truth, made = run
+    fitter = _Fitter()
+    monkeypatch.setattr(ev, "_default_fitter", fitter)
+    out = ev.evaluate_run(path, truth=truth, fraction=0.25, seed=1, progress=False, curve=True,
+                          models="structured,smooth_bc,thesis,bc,bc_pooled,uniform")
+    saved = json.loads((path / "evaluation.json").read_text())
+    assert saved["heldout"] == pytest.approx(out["heldout"])
+    cv = saved["cv"]
+    assert cv["folds"] == 1
+    assert set(cv["scores"]) == {"structured", "smooth_bc", "thesis", "bc", "bc_pooled",
+                                 "uniform", "truth"}
+    assert all(set(v) >= {"loglik", "se"} for v in cv["scores"].values())
+    best = cv["best_baseline"]
+    assert best in ("bc", "bc_pooled")
+    assert all(v["vs"] == best for v in cv["paired"].values())
+    # the data come from the truth: it beats uniform by many standard errors
+    t, u = cv["scores"]["truth"], cv["scores"]["uniform"]
+    assert t["loglik"] - u["loglik"] > 5 * cv["paired"]["uniform"]["se"]
+    assert cv["scores"]["uniform"]["loglik"] == pytest.approx(-np.log(7))
+    # the run's model (thesis, mcmc in summary.json) is refitted once, and the smooth_bc
+    # entry is the structured model with its values switched off
+    models = [c["options"].get("model") for c in fitter.calls]
+    values = [c["options"].get("values", True) for c in fitter.calls]
+    assert ("structured", False) in list(zip(models, values, strict=True))
+    # learning curve: nested fractions, more vehicles, same held-out vehicles
+    curve = saved["curve"]
+    assert [row["fraction"] for row in curve] == list(gen.CURVE_FRACTIONS)
+    n = [row["vehicles"] for row in curve]
+    assert n == sorted(n) and n[-1] == saved["split"]["train_vehicles"]
+    steps = {row["scores"]["bc"]["steps"] for row in curve}
+    assert len(steps) == 1
+    assert set(curve[0]["policy_error"]) >= {"structured", "bc", "uniform"}
+    # the full-data point reuses the main fits: the same scores
+    assert curve[-1]["scores"]["bc"]["loglik"] == pytest.approx(cv["scores"]["bc"]["loglik"])
+    # unseen cells: removed from training, so per-section cloning falls back to uniform there
+    un = saved["unseen_cells"]
+    assert un["cells_removed"] == round(0.1 * un["cells_visited"]) and un["heldout_frames"] > 0
+    assert un["scores"]["bc"]["loglik"] < cv["scores"]["bc"]["loglik"]
+    # calibration: the sampled models' coverage and the structured model's LOO
+    cal = saved["calibration"]
+    assert cal["model"] == "structured" and cal["cells"] > 0
+    assert 0 <= cal["coverage_50"] <= cal["coverage_90"] <= 1
+    assert "loo" in cal["by_model"]["structured"]
+    assert saved["config"]["models"][0] == "structured"
+
+
+def test_k_fold_cross_validation_scores_every_vehicle_once(run, monkeypatch):
+    path, truth, made = run
+    monkeypatch.setattr(ev, "_default_fitter", _Fitter())
+    out = ev.evaluate_run(path, progress=False, folds=3, models="bc,bc_pooled,uniform",
+                          unseen=False, calibrate=False)
+    cv = out["cv"]
+    assert cv["folds"] == 3
+    on = made["traj"][(made["traj"]["y"] >= 0) & (made["traj"]["y"] < 1200)]
+    assert cv["scores"]["bc"]["steps"] == len(on)
+    assert cv["scores"]["bc"]["vehicles"] == on["vehicle"].nunique()
+    assert out["unseen_cells"] is None and out["calibration"] is None
+
+
+def test_bad_model_names_are_refused(run):
+    path, _, _ = run
+    with pytest.raises(InputError, match="models"):
+        ev.evaluate_run(path, progress=False, models="structured,nonsense")
+    with pytest.raises(InputError, match="folds"):
+        ev.evaluate_run(path, progress=False, folds=0)
