@@ -54,7 +54,7 @@ def one(truth: str, seed: int, args: argparse.Namespace, work: Path) -> dict[str
     settings = {name: dict(nuts) for name in ("structured", "smooth_bc", "thesis")}
     out = evaluate(traj, mdp, truth_arrays["bounds"], truth=truth_arrays, fraction=0.2,
                    split_seed=seed, method="mcmc", progress=args.progress, fitter=_fitter,
-                   compare=gen.DEFAULT_MODELS, curve=True, unseen=True, calibrate=True,
+                   compare_models=gen.DEFAULT_MODELS, curve=True, unseen=True, calibrate=True,
                    settings=settings, model="structured", seed=seed, **nuts)
     # the coverage before the fix: the likelihood treats frames as independent
     train, test = heldout_split(traj, 0.2, seed)

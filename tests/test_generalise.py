@@ -105,3 +105,27 @@ def test_bad_model_names_are_refused(run):
         ev.evaluate_run(path, progress=False, models="structured,nonsense")
     with pytest.raises(InputError, match="folds"):
         ev.evaluate_run(path, progress=False, folds=0)
+
+
+def test_a_structured_run_is_refitted_with_its_settings_and_estimated_dispersion(run, monkeypatch):
+    from mergeirl.inference.options import StructuredOptions
+
+    path, truth, _ = run
+    summary = json.loads((path / "summary.json").read_text())
+    summary.update({"model": "structured", "method": "mcmc",
+                    "settings": {"model": "structured", "seed": 2,
+                                 **StructuredOptions(draws=50).to_dict()}})
+    write_json(path / "summary.json", summary)
+    fitter = _Fitter()
+    monkeypatch.setattr(ev, "_default_fitter", fitter)
+    out = ev.evaluate_run(path, progress=False, models="structured,bc", unseen=False,
+                          refit_draws=20)
+    first = fitter.calls[0]["options"]
+    # the run's own options (its record's "compare" among them) reach the refit, with the
+    # overdispersion estimated on the training vehicles and evaluate's draws
+    assert first["model"] == "structured" and first["compare"] is True
+    assert first["draws"] == 20 and first["phi"] >= 1.0 and first["seed"] == 2
+    # the comparison's structured entry is the run's refit, not a second fit
+    assert [c["options"].get("model") for c in fitter.calls].count("structured") == 2  # + pooled
+    assert set(out["cv"]["scores"]) == {"structured", "bc"}
+    assert out["fit_info"]["structured"]["dispersion"]["phi"] == first["phi"]

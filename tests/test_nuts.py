@@ -154,7 +154,7 @@ def test_infer_run_writes_an_arviz_readable_posterior(run_dir):
     from mergeirl.inference import infer_run
 
     # the logit chart: pure JAX, so the test's time is compilation, not host callbacks
-    out = infer_run(run_dir, chains=2, warmup=30, draws=10, compare=False, progress=False,
+    out = infer_run(run_dir, model="thesis", chains=2, warmup=30, draws=10, compare=False, progress=False,
                     seed=3, chart="logits", max_tree_depth=4)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["model"] == "thesis" and summary["method"] == "mcmc"

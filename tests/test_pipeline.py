@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import tomllib
 
-import numpy as np
 import pytest
 
 from mergeirl.cli import main as cli_main
@@ -209,8 +208,9 @@ def test_demo_then_run_from_files_to_findings(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_path, capsys):
-    """The README's demo (`mergeirl demo`, default data and sampler) ends with the report's
-    path; on its simulated 3-section data the model fitted on the training vehicles beats
+    """The README's demo (`mergeirl demo`, default data and model) ends with the report's
+    path; its structured model converges (no warning), the thesis's model is fitted beside
+    it, and on the simulated 3-section data the model fitted on the training vehicles beats
     uniform and pooled on the held-out vehicles and is within 2% of the true policies'
     log-likelihood per step on the same vehicles."""
     import json
@@ -220,17 +220,20 @@ def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_pa
     captured = capsys.readouterr()
     assert captured.out.strip().splitlines()[-1] == str(run / "report.html")
     assert "[5/5] report done" in captured.err  # progress, one line per stage
+    assert "not converged" not in captured.err
+    assert not [ln for ln in captured.err.splitlines() if ln.startswith("warning:")]
     assert (run / "report.html").stat().st_size > 100_000
 
     ev = json.loads((run / "evaluation.json").read_text())
     h = ev["heldout"]
     assert ev["method"] == "mcmc"
-    diag = json.loads((run / "summary.json").read_text())["diagnostics"]
-    n_sections = len(json.loads((run / "sections.json").read_text())["bounds"])
-    assert len(diag["face_count_rhat"]) == len(diag["face_count_mean"]) == n_sections
-    with np.load(run / "posterior.npz") as f:
-        assert f["face_trace"].shape[2] == n_sections
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["model"] == "structured" and summary["diagnostics"]["converged"] is True
+    assert "thesis" in summary["beside"] and (run / "posterior_model-thesis.npz").exists()
     assert h["model"] > h["uniform"] and h["model"] > h["pooled"]
     assert (h["truth"] - h["model"]) / abs(h["truth"]) < 0.02
     assert ev["truth"]["policy_error"]["model"] < ev["truth"]["policy_error"]["pooled"]
+    # every compared model scored on the same vehicles, with standard errors
+    assert set(ev["cv"]["scores"]) >= {"structured", "smooth_bc", "thesis", "bc", "truth"}
+    assert ev["calibration"]["model"] == "structured" and ev["calibration"]["cells"] > 50
     assert ev["split"]["test_vehicles"] >= 100

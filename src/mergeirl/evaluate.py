@@ -129,7 +129,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
              fraction: float = 0.2, split_seed: int = 0, method: str = "mcmc", smoothing: float = 1.0,
              fitter: Fitter | None = None, progress: bool = True,
              refind: Callable[[pd.DataFrame], Any] | None = None,
-             compare: Sequence[str] = (), folds: int = 1, curve: bool = False,
+             compare_models: Sequence[str] = (), folds: int = 1, curve: bool = False,
              unseen: bool = True, calibrate: bool = True, refit_draws: int = 0,
              settings: dict[str, dict[str, Any]] | None = None,
              **fit_options: Any) -> dict[str, Any]:
@@ -141,7 +141,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     :func:`mergeirl.inference.fit`.  With ``refind(train) -> bounds`` the sections are found
     again on the training vehicles alone (``bounds`` is then only reported, as
     ``bounds_all_vehicles``), so that held-out vehicles do not choose their own sections.
-    ``compare`` names the models of :mod:`mergeirl.generalise` to fit and score on the same
+    ``compare_models`` names the models of :mod:`mergeirl.generalise` to fit and score on the same
     split (blocks ``cv``, ``unseen_cells``, ``calibration``, and with ``curve`` the learning
     curve; ``folds`` >= 2 makes ``cv`` K-fold by vehicle); ``settings[name]`` are an IRL
     entry's fit options (the run's model gets ``fit_options``) and ``refit_draws`` > 0 sets
@@ -229,8 +229,8 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
             "relative_gap_to_truth": gap,
             **bound_error(b, truth["bounds"]),
         }
-    if compare:
-        out.update(_comparison(train, test, traj, mdp, b, compare, fitter=fitter,
+    if compare_models:
+        out.update(_comparison(train, test, traj, mdp, b, compare_models, fitter=fitter,
                                method=method, model=model, fit_options=fit_options,
                                settings=settings or {}, truth=truth, folds=folds, curve=curve,
                                unseen=unseen, calibrate=calibrate, draws=refit_draws,
@@ -411,7 +411,7 @@ def evaluate_run(run: Path | str, *, options: EvaluateOptions | None = None,
             refind = functools.partial(find_bounds, n_states=ss.n_states, n_actions=ss.n_actions,
                                        config=config)
     out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, split_seed=seed,
-                   method=method, progress=progress, refind=refind, compare=opts.compared(),
+                   method=method, progress=progress, refind=refind, compare_models=opts.compared(),
                    folds=opts.folds, curve=opts.curve, unseen=opts.unseen,
                    calibrate=opts.calibrate, refit_draws=opts.refit_draws, **settings)
     if truth is not None:

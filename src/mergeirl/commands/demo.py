@@ -16,9 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of the simulation and every stage, at least 0 (default 0)")
     parser.add_argument("--model", choices=MODELS, default=None,
-                        help="reward model (default: the config's, thesis)")
+                        help="reward model (default: the config's, structured)")
     parser.add_argument("--method", choices=METHODS, default=None,
-                        help="inference method (default mcmc: NUTS over log-Gamma rewards; see its R-hat)")
+                        help="inference method (default mcmc: NUTS; lw selects the thesis's model)")
     parser.add_argument("--vehicles", type=int, default=None, metavar="N",
                         help="simulated lane-6 vehicles (default: the simulator's)")
     parser.add_argument("--config", metavar="FILE", default=None, help="TOML config")
@@ -37,6 +37,11 @@ def main(args: argparse.Namespace) -> int:
     if args.vehicles is not None:  # checked here, before anything is written
         SimulateOptions.make({"n_vehicles": args.vehicles}, label=SimulateOptions.flag_of)
     cfg = load_config(args.config, {"infer.model": args.model})
+    if args.config is None:  # the demo's own settings (mergeirl.pipeline.DEMO_SETTINGS)
+        from mergeirl.pipeline import DEMO_SETTINGS
+
+        for table, values in DEMO_SETTINGS.items():
+            cfg[table].update(values)
     if args.seed is not None:
         set_seed(cfg, args.seed, name="--seed")  # checked here, before anything is written
     report = demo(args.run, seed=args.seed, method=args.method, n_vehicles=args.vehicles,
