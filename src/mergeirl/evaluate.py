@@ -167,14 +167,14 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     say(f"evaluate: fitting {method} on {train['vehicle'].nunique()} training vehicles "
         f"({b.shape[0]} sections)")
     t0 = time.perf_counter()
-    model = _fit(fitter, method, train, b, mdp, progress, fit_options)
+    model, model_note = _fit(fitter, method, train, b, mdp, progress, fit_options)
     t_model = time.perf_counter() - t0
 
     road = whole_road((b[0, 0], b[-1, 1]))  # the sections tile the run's road window
     N1, n1 = task_counts(train, road, S, A)
     say(f"evaluate: fitting the pooled {method} model (one task, whole road)")
     t0 = time.perf_counter()
-    pooled = _fit(fitter, method, train, road, mdp, progress, fit_options)
+    pooled, _ = _fit(fitter, method, train, road, mdp, progress, fit_options)
     t_pooled = time.perf_counter() - t0
 
     policies: dict[str, tuple[np.ndarray, np.ndarray]] = {
@@ -231,7 +231,8 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
         }
     if compare_models:
         out.update(_comparison(train, test, traj, mdp, b, compare_models, fitter=fitter,
-                               method=method, model=model, fit_options=fit_options,
+                               method=method, model=model, model_note=model_note,
+                               fit_options=fit_options,
                                settings=settings or {}, truth=truth, folds=folds, curve=curve,
                                unseen=unseen, calibrate=calibrate, draws=refit_draws,
                                seed=int(fit_options.get("seed", 0)), split_seed=split_seed,
@@ -240,9 +241,9 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
 
 
 def _fit(fitter: Fitter, method: str, train: pd.DataFrame, bounds: np.ndarray, mdp: MDP,
-         progress: bool, fit_options: dict[str, Any]) -> Any:
-    """The run's model refitted on the training frames (the structured model with its
-    estimated overdispersion, :func:`mergeirl.generalise.fit_irl`)."""
+         progress: bool, fit_options: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """The run's model refitted on the training frames, and its notes (the structured model
+    with its estimated overdispersion, :func:`mergeirl.generalise.fit_irl`)."""
     if fit_options.get("model") == "structured":
         from mergeirl.generalise import fit_irl
 
@@ -250,7 +251,7 @@ def _fit(fitter: Fitter, method: str, train: pd.DataFrame, bounds: np.ndarray, m
         return fit_irl(fitter, "structured", method, train, mdp, bounds, opts,
                        seed=int(fit_options.get("seed", 0)), progress=progress)
     N, n_traj = task_counts(train, bounds, mdp.n_states, mdp.n_actions)
-    return fitter(method, N, n_traj, mdp, progress=progress, **fit_options)
+    return fitter(method, N, n_traj, mdp, progress=progress, **fit_options), {}
 
 
 def _entry_of(fit_options: dict[str, Any], method: str) -> str | None:
@@ -263,6 +264,7 @@ def _entry_of(fit_options: dict[str, Any], method: str) -> str | None:
 
 def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp: MDP,
                 b: np.ndarray, names: Sequence[str], *, fitter: Fitter, method: str, model: Any,
+                model_note: dict[str, Any],
                 fit_options: dict[str, Any], settings: dict[str, dict[str, Any]],
                 truth: dict[str, np.ndarray] | None, folds: int, curve: bool, unseen: bool,
                 calibrate: bool, draws: int, seed: int, split_seed: int,
@@ -279,7 +281,7 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
     reuse: dict[str, gen.Fitted] = {}
     if run_entry in names:
         reuse[run_entry] = gen.Fitted(np.asarray(model.policy_mean), b, gen._draws_of(model),
-                                      0.0, dict(getattr(model, "_dispersion", {})))
+                                      0.0, model_note)
     kw: dict[str, Any] = {"fitter": fitter, "settings": settings, "seed": seed, "draws": draws}
     t0 = time.perf_counter()
     fits = gen.fit_models(train, mdp, b, names, progress=progress, reuse=reuse, **kw)

@@ -99,9 +99,11 @@ def irl_options(name: str, settings: dict[str, dict[str, Any]], draws: int = 0
 
 
 def fit_irl(fitter: Fitter, model: str, method: str, train: pd.DataFrame, mdp: MDP,
-            bounds: np.ndarray, options: dict[str, Any], *, seed: int, progress: bool) -> Any:
+            bounds: np.ndarray, options: dict[str, Any], *, seed: int, progress: bool
+            ) -> tuple[Any, dict[str, Any]]:
     """Fit an IRL model to the training frames, applying the structured model's estimated
-    overdispersion (``dispersion = "estimate"``: temper / phi, phi from these frames)."""
+    overdispersion (``dispersion = "estimate"``: temper / phi, phi from these frames).
+    Returns (the fit, ``{"dispersion", "power"}`` where it was estimated, else {})."""
     S, A = mdp.n_states, mdp.n_actions
     N, n_traj = task_counts(train, bounds, S, A)
     opts = dict(options)
@@ -112,13 +114,7 @@ def fit_irl(fitter: Fitter, model: str, method: str, train: pd.DataFrame, mdp: M
         disp = calibration.dispersion(train, bounds, S, A)
         opts["phi"] = disp["phi"]
         note = {"dispersion": disp, "power": float(opts.get("temper", 1.0)) / disp["phi"]}
-    result = fitter(method, N, n_traj, mdp, model=model, seed=seed, progress=progress, **opts)
-    if note:
-        try:
-            object.__setattr__(result, "_dispersion", note)
-        except (AttributeError, TypeError):
-            pass
-    return result
+    return fitter(method, N, n_traj, mdp, model=model, seed=seed, progress=progress, **opts), note
 
 
 def _draws_of(result: Any) -> np.ndarray | None:
@@ -157,9 +153,8 @@ def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str],
             model, method, opts = irl_options(name, settings, draws)
             _say(progress, f"evaluate: fitting {name} ({model}, {method}) on "
                            f"{train['vehicle'].nunique()} vehicles")
-            res = fit_irl(fitter, model, method, train, mdp, b, opts, seed=seed,
-                          progress=progress)
-            info = dict(getattr(res, "_dispersion", {}))
+            res, info = fit_irl(fitter, model, method, train, mdp, b, opts, seed=seed,
+                                progress=progress)
             summary = getattr(res, "summary", None)
             if callable(summary):
                 s = summary()
@@ -235,15 +230,16 @@ def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
     every model, and score the held-out frames in the removed cells."""
     b = check_bounds(bounds)
     S = mdp.n_states
-    cell_tr = section_of(train["y"].to_numpy(), b) * S + train["state"].to_numpy()
-    cell_tr = np.where(section_of(train["y"].to_numpy(), b) >= 0, cell_tr, -1)
+    def cells(frames: pd.DataFrame) -> np.ndarray:  # m * S + s, -1 off the road
+        m = section_of(frames["y"].to_numpy(), b)
+        return np.where(m >= 0, m * S + frames["state"].to_numpy(), -1)
+
+    cell_tr = cells(train)
     visited = np.unique(cell_tr[cell_tr >= 0])
     k = max(1, int(round(share * visited.size)))
     removed = np.sort(np.random.default_rng([seed, 16]).choice(visited, size=k, replace=False))
     kept = train.loc[~np.isin(cell_tr, removed)]
-    m_te = section_of(test["y"].to_numpy(), b)
-    cell_te = np.where(m_te >= 0, m_te * S + test["state"].to_numpy(), -1)
-    scored = test.loc[np.isin(cell_te, removed)]
+    scored = test.loc[np.isin(cells(test), removed)]
     vehicles = np.unique(scored["vehicle"].to_numpy())
     _say(progress, f"evaluate: unseen cells ({k} of {visited.size} removed)")
     fits = fit_models(kept, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
@@ -265,18 +261,15 @@ def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[st
     vehicles = np.unique(frames["vehicle"].to_numpy())
     fold_of = scoring.vehicle_folds(vehicles, folds, seed)
     fold = fold_of[np.searchsorted(vehicles, frames["vehicle"].to_numpy())]
-    pooled: dict[str, list[np.ndarray]] = {}
+    # every vehicle is scored in one fold only, so the folds' per-vehicle arrays add up
+    table: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for f in range(folds):
         _say(progress, f"evaluate: fold {f + 1} of {folds}")
         fits = fit_models(frames.loc[fold != f], mdp, b, names, fitter=fitter,
                           settings=settings, seed=seed, draws=draws, progress=progress)
-        pv = per_vehicle(fits, frames.loc[fold == f], vehicles, truth)
-        for name, (ll, n) in pv.items():
-            pooled.setdefault(name + ":ll", []).append(ll)
-            pooled.setdefault(name + ":n", []).append(n)
-    table = {name.split(":")[0]: (np.sum(pooled[name], axis=0),
-                                  np.sum(pooled[name.replace(":ll", ":n")], axis=0))
-             for name in pooled if name.endswith(":ll")}
+        for name, (ll, n) in per_vehicle(fits, frames.loc[fold == f], vehicles, truth).items():
+            ll0, n0 = table.get(name, (0.0, 0.0))
+            table[name] = (ll0 + ll, n0 + n)
     return {"folds": folds, **scoring.score_table(table, BASELINES)}
 
 

@@ -47,10 +47,19 @@ def write_model_posterior(run: Path | str, result: Posterior, *, bounds: np.ndar
     from mergeirl import runfolder as rf
     from mergeirl.io import save_npz
 
-    arrays = {"method": np.array(result.method), "model": np.array(result.model),
-              **result.arrays(), "bounds": np.asarray(bounds), "counts": np.asarray(N)}
-    light = {k: v for k, v in arrays.items() if not k.endswith("_draws")}
+    light = _light(_arrays(result, bounds, N))
     return save_npz(Path(run) / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz", **light)
+
+
+def _arrays(result: Posterior, bounds: np.ndarray, N: np.ndarray) -> dict[str, np.ndarray]:
+    """The arrays of ``posterior.npz``: the result's, its model and method, bounds, counts."""
+    return {"method": np.array(result.method), "model": np.array(result.model),
+            **result.arrays(), "bounds": np.asarray(bounds), "counts": np.asarray(N)}
+
+
+def _light(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The arrays of ``posterior_model-NAME.npz``: all but the draws."""
+    return {k: v for k, v in arrays.items() if not k.endswith("_draws")}
 
 
 def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N: np.ndarray,
@@ -73,12 +82,10 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
                     "n_traj": np.asarray(n_traj).tolist(),
                     "frames_per_task": np.asarray(N).sum(axis=(1, 2)).astype(int).tolist()})
     summary.update(extra or {})
-    arrays = {"method": np.array(result.method), "model": np.array(result.model),
-              **result.arrays(), "bounds": np.asarray(bounds), "counts": np.asarray(N)}
+    arrays = _arrays(result, bounds, N)
     save_npz(run / rf.POSTERIOR_NPZ, **arrays)
     # the latest fit of each model stays beside it, for the report's side-by-side figures
-    light = {k: v for k, v in arrays.items() if not k.endswith("_draws")}
-    save_npz(run / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz", **light)
+    save_npz(run / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz", **_light(arrays))
     draws = getattr(result, "draws", None)
     nc = run / rf.POSTERIOR_NC
     if draws is not None:
