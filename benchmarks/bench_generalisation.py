@@ -120,6 +120,38 @@ def floors(runs: list[dict[str, Any]]) -> dict[str, Any]:
             for k, v in rows.items()}
 
 
+def across_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per truth and curve fraction: the mean and the spread (sd over seeds) of the
+    structured model's gain over tuned BC, its z (gain / paired se) and the share of BC's gap
+    to the truth it closes; the same for smooth_bc on the unseen cells."""
+    out: dict[str, Any] = {}
+    for truth in sorted({r["truth"] for r in runs}):
+        rs = [r for r in runs if r["truth"] == truth]
+        rows = []
+        for i, row in enumerate(rs[0]["curve"]):
+            per = []
+            for r in rs:
+                c = r["curve"][i]
+                sc, d = c["scores"], c["focus"]["vs"]["bc"]
+                bc, tr = sc["bc"]["loglik"], sc["truth"]["loglik"]
+                per.append((d["diff"], d["diff"] / d["se"] if d["se"] else np.nan,
+                            (sc["structured"]["loglik"] - bc) / (tr - bc) if tr != bc else np.nan,
+                            (sc["smooth_bc"]["loglik"] - bc) / (tr - bc)
+                            if tr != bc and "smooth_bc" in sc else np.nan))
+            a = np.asarray(per, dtype=np.float64)
+            sd = a.std(axis=0, ddof=1) if len(a) > 1 else np.full(4, np.nan)
+            rows.append({"fraction": row["fraction"], "seeds": len(a),
+                         "diff_vs_bc": {"mean": a[:, 0].mean(), "sd": sd[0]},
+                         "z": {"mean": a[:, 1].mean(), "sd": sd[1]},
+                         "gap_closed": {"mean": a[:, 2].mean(), "sd": sd[2]},
+                         "gap_closed_smooth_bc": {"mean": a[:, 3].mean(), "sd": sd[3]}})
+        unseen = [r["unseen_cells"]["focus"]["vs"] for r in rs]
+        out[truth] = {"curve": rows, "unseen_z": {
+            m: [u[m]["diff"] / u[m]["se"] if u[m]["se"] else None for u in unseen]
+            for m in unseen[0]}}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1")
@@ -141,6 +173,7 @@ def main() -> None:
                 if args.out:  # nothing lost when a long run is interrupted
                     Path(args.out).write_text(json.dumps({"runs": runs}, default=float))
     result = {"benchmark": "generalisation", "settings": vars(args), "floors": floors(runs),
+              "across_seeds": across_seeds(runs),
               "runs": runs, "seconds": time.perf_counter() - t0}
     text = json.dumps(result, indent=1, default=float)
     if args.out:

@@ -118,14 +118,32 @@ def test_a_structured_run_is_refitted_with_its_settings_and_estimated_dispersion
     write_json(path / "summary.json", summary)
     fitter = _Fitter()
     monkeypatch.setattr(ev, "_default_fitter", fitter)
-    out = ev.evaluate_run(path, progress=False, models="structured,bc", unseen=False,
-                          refit_draws=20)
+    out = ev.evaluate_run(path, progress=False, models="structured,smooth_bc,bc", unseen=False,
+                          refit_draws=20, refit_chains=3)
     first = fitter.calls[0]["options"]
     # the run's own options (its record's "compare" among them) reach the refit, with the
-    # overdispersion estimated on the training vehicles and evaluate's draws
+    # overdispersion estimated on the training vehicles and evaluate's draws and chains
     assert first["model"] == "structured" and first["compare"] is True
     assert first["draws"] == 20 and first["phi"] >= 1.0 and first["seed"] == 2
+    assert first["chains"] == 3 and first["warmup"] == 150  # warm-up: the run's own
+    # the comparison's other sampled fits get the same NUTS overrides
+    sbc = next(c["options"] for c in fitter.calls if c["options"].get("values") is False)
+    assert (sbc["chains"], sbc["draws"]) == (3, 20)
+    assert out["compare_nuts"] == {"chains": 3, "draws": 20}
+    assert out["config"]["refit_chains"] == 3
     # the comparison's structured entry is the run's refit, not a second fit
-    assert [c["options"].get("model") for c in fitter.calls].count("structured") == 2  # + pooled
-    assert set(out["cv"]["scores"]) == {"structured", "bc"}
+    assert sum(c["options"].get("model") == "structured" and c["options"].get("values", True)
+               for c in fitter.calls) == 2  # + pooled
+    assert set(out["cv"]["scores"]) == {"structured", "smooth_bc", "bc"}
     assert out["fit_info"]["structured"]["dispersion"]["phi"] == first["phi"]
+
+
+def test_nuts_overrides_keep_positive_entries_and_refuse_unknown_keys():
+    assert gen.nuts_overrides({"chains": 2, "warmup": 0, "draws": 150}) == {"chains": 2,
+                                                                            "draws": 150}
+    assert gen.nuts_overrides(None) == {}
+    with pytest.raises(ValueError, match="unknown"):
+        gen.nuts_overrides({"steps": 3})
+    # a likelihood-weighting entry takes none of them
+    assert "chains" not in gen.irl_options("thesis_lw", {}, {"chains": 2})[2]
+    assert gen.irl_options("smooth_bc", {}, {"chains": 2})[2] == {"values": False, "chains": 2}

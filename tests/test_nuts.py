@@ -71,6 +71,20 @@ def test_driver_gives_the_same_chains_on_a_dask_cluster():
     np.testing.assert_array_equal(here.values["x"], there.values["x"])
 
 
+def test_chains_on_threads_match_one_after_another(monkeypatch):
+    # in-process, chains run on one thread per core; the draws must not depend on that
+    from mergeirl.inference import backends
+
+    data = {"mu": np.array([0.0, 1.0]), "sd": np.array([1.0, 0.3])}
+    settings = nuts.NUTSSettings(chains=3, warmup=30, draws=20, max_tree_depth=3)
+    runs = {}
+    for cores in (1, 2):  # 2 threads for 3 chains: one thread runs two of them
+        monkeypatch.setattr(backends, "available_cores", lambda c=cores: c)
+        runs[cores] = nuts.sample(gaussian_build, data, None, settings, seed=4, progress=False)
+    np.testing.assert_array_equal(runs[1].values["x"], runs[2].values["x"])
+    np.testing.assert_array_equal(runs[1].stats["num_steps"], runs[2].stats["num_steps"])
+
+
 def test_rank_normalised_diagnostics_on_known_draws():
     rng = np.random.default_rng(0)
     good = rng.normal(size=(4, 500, 6))

@@ -131,6 +131,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
              refind: Callable[[pd.DataFrame], Any] | None = None,
              compare_models: Sequence[str] = (), folds: int = 1, curve: bool = False,
              unseen: bool = True, calibrate: bool = True, refit_draws: int = 0,
+             refit_chains: int = 0, refit_warmup: int = 0,
              settings: dict[str, dict[str, Any]] | None = None,
              **fit_options: Any) -> dict[str, Any]:
     """Split ``traj`` by vehicle (``fraction`` held out, seeded by ``split_seed``), fit the
@@ -144,13 +145,18 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     ``compare_models`` names the models of :mod:`mergeirl.generalise` to fit and score on the same
     split (blocks ``cv``, ``unseen_cells``, ``calibration``, and with ``curve`` the learning
     curve; ``folds`` >= 2 makes ``cv`` K-fold by vehicle); ``settings[name]`` are an IRL
-    entry's fit options (the run's model gets ``fit_options``) and ``refit_draws`` > 0 sets
-    the draws per chain of every NUTS fit of the comparison and of the refits.
+    entry's fit options (the run's model gets ``fit_options``); ``refit_draws``,
+    ``refit_chains`` and ``refit_warmup`` > 0 set the draws per chain, the chains and the
+    warm-up of every NUTS fit of the comparison and of the refits (0: each model's own).
     Returns the content of ``evaluation.json``.
     """
     fitter = fitter or _default_fitter
-    if refit_draws > 0 and method == "mcmc":
-        fit_options = {**fit_options, "draws": int(refit_draws)}
+    from mergeirl.generalise import nuts_overrides
+
+    refit = nuts_overrides({"chains": refit_chains, "warmup": refit_warmup,
+                            "draws": refit_draws})
+    if method == "mcmc":
+        fit_options = {**fit_options, **refit}
     b_all = check_bounds(bounds)
     b = b_all
     S, A = mdp.n_states, mdp.n_actions
@@ -234,7 +240,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
                                method=method, model=model, model_note=model_note,
                                fit_options=fit_options,
                                settings=settings or {}, truth=truth, folds=folds, curve=curve,
-                               unseen=unseen, calibrate=calibrate, draws=refit_draws,
+                               unseen=unseen, calibrate=calibrate, nuts=refit,
                                seed=int(fit_options.get("seed", 0)), split_seed=split_seed,
                                progress=progress))
     return out
@@ -267,7 +273,7 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
                 model_note: dict[str, Any],
                 fit_options: dict[str, Any], settings: dict[str, dict[str, Any]],
                 truth: dict[str, np.ndarray] | None, folds: int, curve: bool, unseen: bool,
-                calibrate: bool, draws: int, seed: int, split_seed: int,
+                calibrate: bool, nuts: dict[str, int], seed: int, split_seed: int,
                 progress: bool) -> dict[str, Any]:
     """The blocks ``cv``, ``curve``, ``unseen_cells`` and ``calibration`` (issue 15)."""
     from mergeirl import generalise as gen
@@ -282,12 +288,13 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
     if run_entry in names:
         reuse[run_entry] = gen.Fitted(np.asarray(model.policy_mean), b, gen._draws_of(model),
                                       0.0, model_note)
-    kw: dict[str, Any] = {"fitter": fitter, "settings": settings, "seed": seed, "draws": draws}
+    kw: dict[str, Any] = {"fitter": fitter, "settings": settings, "seed": seed, "nuts": nuts}
     t0 = time.perf_counter()
     fits = gen.fit_models(train, mdp, b, names, progress=progress, reuse=reuse, **kw)
     on = test.loc[(test["y"] >= b[0, 0]) & (test["y"] < b[-1, 1])]
     vehicles = np.unique(on["vehicle"].to_numpy())
-    out: dict[str, Any] = {"models": list(names), "compare_draws": int(draws) or None}
+    out: dict[str, Any] = {"models": list(names), "compare_draws": nuts.get("draws"),
+                           "compare_nuts": dict(nuts) or None}
     if folds >= 2:
         out["cv"] = gen.cross_validate(traj, mdp, b, names, folds=folds, truth=truth,
                                        progress=progress, **kw)
@@ -352,6 +359,10 @@ class EvaluateOptions(Options):
                              help="posterior predictive coverage, persistence and PSIS-LOO")
     refit_draws: int = option(0, ge=0, metavar="N",
                               help="draws per chain of every NUTS refit (0: each model's own)")
+    refit_chains: int = option(0, ge=0, metavar="N",
+                               help="chains of every NUTS refit (0: each model's own)")
+    refit_warmup: int = option(0, ge=0, metavar="N",
+                               help="warm-up iterations of every NUTS refit (0: each model's own)")
 
     def check(self) -> None:
         if self.models.strip().lower() != "none":
@@ -415,12 +426,14 @@ def evaluate_run(run: Path | str, *, options: EvaluateOptions | None = None,
     out = evaluate(traj, mdp, bounds, truth=truth_arrays, fraction=fraction, split_seed=seed,
                    method=method, progress=progress, refind=refind, compare_models=opts.compared(),
                    folds=opts.folds, curve=opts.curve, unseen=opts.unseen,
-                   calibrate=opts.calibrate, refit_draws=opts.refit_draws, **settings)
+                   calibrate=opts.calibrate, refit_draws=opts.refit_draws,
+                   refit_chains=opts.refit_chains, refit_warmup=opts.refit_warmup, **settings)
     if truth is not None:
         out["truth"]["file"] = str(truth)
     out["config"] = {"fraction": fraction, "seed": seed, "method": method,
                      "models": list(opts.compared()), "folds": opts.folds, "curve": opts.curve,
-                     "refit_draws": opts.refit_draws,
+                     "refit_draws": opts.refit_draws, "refit_chains": opts.refit_chains,
+                     "refit_warmup": opts.refit_warmup,
                      "keep_sections": keep_sections,
                      "truth": str(truth) if truth is not None else None, "fit_options": settings}
     write_json(run / EVALUATION_JSON, _finite(out))

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -87,15 +87,29 @@ def _say(progress: bool, msg: str) -> None:
         sys.stderr.flush()
 
 
-def irl_options(name: str, settings: dict[str, dict[str, Any]], draws: int = 0
-                ) -> tuple[str, str, dict[str, Any]]:
+NUTS_KEYS = ("chains", "warmup", "draws")
+
+
+def irl_options(name: str, settings: dict[str, dict[str, Any]],
+                nuts: Mapping[str, int] | None = None) -> tuple[str, str, dict[str, Any]]:
     """(model, method, fit options) of IRL entry ``name``: ``settings[name]`` (e.g. the run's
-    recorded settings), the entry's fixed options, and ``draws`` per chain when > 0."""
+    recorded settings), the entry's fixed options, and ``nuts`` (chains, warmup, draws
+    per chain) for a NUTS fit."""
     model, method, fixed = IRL[name]
     opts = {**settings.get(name, {}), **fixed}
-    if draws > 0 and method == "mcmc":
-        opts["draws"] = int(draws)
+    if method == "mcmc":
+        opts.update(nuts_overrides(nuts))
     return model, method, opts
+
+
+def nuts_overrides(nuts: Mapping[str, int] | None) -> dict[str, int]:
+    """The positive entries of ``nuts`` among chains, warmup and draws (0 keeps a model's own);
+    other keys raise ValueError."""
+    nuts = dict(nuts or {})
+    bad = sorted(set(nuts) - set(NUTS_KEYS))
+    if bad:
+        raise ValueError(f"nuts overrides: unknown {bad}, expected {NUTS_KEYS}")
+    return {k: int(v) for k, v in nuts.items() if v and int(v) > 0}
 
 
 def fit_irl(fitter: Fitter, model: str, method: str, train: pd.DataFrame, mdp: MDP,
@@ -127,7 +141,8 @@ def _draws_of(result: Any) -> np.ndarray | None:
 
 def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str], *,
                fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
-               draws: int = 0, progress: bool = False, reuse: dict[str, Fitted] | None = None
+               nuts: Mapping[str, int] | None = None, progress: bool = False,
+               reuse: dict[str, Fitted] | None = None
                ) -> dict[str, Fitted]:
     """Fit each model of ``names`` on ``train`` (frames with y, state, action, vehicle,
     trajectory); ``reuse`` supplies fits already made on the same frames."""
@@ -150,7 +165,7 @@ def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str],
             out[name] = Fitted(scoring.bc_policy(Nb, tuned["smoothing"]), bb,
                                seconds=time.perf_counter() - t0, info=tuned)
         else:
-            model, method, opts = irl_options(name, settings, draws)
+            model, method, opts = irl_options(name, settings, nuts)
             _say(progress, f"evaluate: fitting {name} ({model}, {method}) on "
                            f"{train['vehicle'].nunique()} vehicles")
             res, info = fit_irl(fitter, model, method, train, mdp, b, opts, seed=seed,
@@ -191,7 +206,8 @@ def policy_errors(fits: dict[str, Fitted], truth: dict[str, np.ndarray], frames:
 
 def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
                    names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
-                   seed: int = 0, draws: int = 0, fractions: Sequence[float] = CURVE_FRACTIONS,
+                   seed: int = 0, nuts: Mapping[str, int] | None = None,
+                   fractions: Sequence[float] = CURVE_FRACTIONS,
                    truth: dict[str, np.ndarray] | None = None,
                    full: dict[str, Fitted] | None = None, progress: bool = False
                    ) -> list[dict[str, Any]]:
@@ -210,7 +226,7 @@ def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: An
         sub = train.loc[np.isin(train["vehicle"].to_numpy(), order[:n])]
         _say(progress, f"evaluate: learning curve at {frac:g} ({n} training vehicles)")
         fits = fit_models(sub, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
-                          draws=draws, progress=progress,
+                          nuts=nuts, progress=progress,
                           reuse=full if n == train_ids.size else None)
         table = scoring.score_table(per_vehicle(fits, test, vehicles, truth), BASELINES)
         row: dict[str, Any] = {"fraction": float(frac), "vehicles": n,
@@ -223,7 +239,8 @@ def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: An
 
 def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
                  names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
-                 seed: int = 0, draws: int = 0, share: float = UNSEEN_SHARE,
+                 seed: int = 0, nuts: Mapping[str, int] | None = None,
+                 share: float = UNSEEN_SHARE,
                  truth: dict[str, np.ndarray] | None = None, progress: bool = False
                  ) -> dict[str, Any]:
     """Remove a seeded ``share`` of the visited (section, state) cells from training, fit
@@ -243,7 +260,7 @@ def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
     vehicles = np.unique(scored["vehicle"].to_numpy())
     _say(progress, f"evaluate: unseen cells ({k} of {visited.size} removed)")
     fits = fit_models(kept, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
-                      draws=draws, progress=progress)
+                      nuts=nuts, progress=progress)
     table = scoring.score_table(per_vehicle(fits, scored, vehicles, truth), BASELINES)
     return {"cells_removed": int(k), "cells_visited": int(visited.size),
             "removed": [[int(c // S), int(c % S)] for c in removed],
@@ -252,7 +269,8 @@ def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
 
 def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str], *,
                    folds: int, fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
-                   draws: int = 0, truth: dict[str, np.ndarray] | None = None,
+                   nuts: Mapping[str, int] | None = None,
+                   truth: dict[str, np.ndarray] | None = None,
                    progress: bool = False) -> dict[str, Any]:
     """K-fold cross-validation by vehicle: every vehicle is held out once, and the scores
     pool every vehicle's held-out log-likelihood."""
@@ -266,7 +284,7 @@ def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[st
     for f in range(folds):
         _say(progress, f"evaluate: fold {f + 1} of {folds}")
         fits = fit_models(frames.loc[fold != f], mdp, b, names, fitter=fitter,
-                          settings=settings, seed=seed, draws=draws, progress=progress)
+                          settings=settings, seed=seed, nuts=nuts, progress=progress)
         for name, (ll, n) in per_vehicle(fits, frames.loc[fold == f], vehicles, truth).items():
             ll0, n0 = table.get(name, (0.0, 0.0))
             table[name] = (ll0 + ll, n0 + n)
@@ -283,28 +301,11 @@ def vehicle_loglik_draws(draws: np.ndarray, bounds: np.ndarray, frames: pd.DataF
                          max_draws: int = LOO_DRAWS) -> np.ndarray:
     """Per-draw, per-vehicle log-likelihood (chains, draws, V) of ``frames`` under policy
     draws (chains, draws, M, S, A); at most ``max_draws`` evenly spaced draws per chain."""
+    from mergeirl.inference.netcdf import VehicleCounts
+
     C, D, M, S, A = draws.shape
     keep_d = np.unique(np.linspace(0, D - 1, min(D, max_draws)).astype(np.int64))
-    m = section_of(frames["y"].to_numpy(), bounds)
-    on = m >= 0
-    veh = frames["vehicle"].to_numpy()[on]
-    vehicles, vi = np.unique(veh, return_inverse=True)
-    flat = (m[on] * S + frames["state"].to_numpy()[on].astype(np.int64)) * A + \
-        frames["action"].to_numpy()[on].astype(np.int64)
-    pairs, count = np.unique(np.stack([vi, flat]), axis=1, return_counts=True)
-    logp = np.log(np.maximum(draws[:, keep_d].reshape(C, keep_d.size, -1)[:, :, pairs[1]]
-                             .astype(np.float64), 1e-300))
-    out = np.zeros((C, keep_d.size, vehicles.size))
-    for c in range(C):
-        out[c] = (logp[c] * count) @ _indicator(pairs[0], vehicles.size)
-    return out
-
-
-def _indicator(idx: np.ndarray, n: int) -> Any:
-    from scipy import sparse
-
-    return sparse.csr_matrix((np.ones(idx.size), (np.arange(idx.size), idx)),
-                             shape=(idx.size, n))
+    return VehicleCounts.of(frames, bounds, S, A).loglik(draws[:, keep_d])
 
 
 def calibrate(fits: dict[str, Fitted], train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, *,

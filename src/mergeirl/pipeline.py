@@ -159,11 +159,29 @@ def _describe_evaluation(e: dict[str, Any]) -> str:
     return f"held-out log-lik per step: {text}"
 
 
-#: what the demo changes in the default configuration: the thesis's model is fitted beside
-#: the structured one (the report compares them), and evaluate's refits and comparison
-#: models draw 150 NUTS draws a chain (posterior means; the main fit keeps its 1,000)
-DEMO_SETTINGS: dict[str, dict[str, Any]] = {"infer": {"beside": "thesis"},
-                                            "evaluate": {"refit_draws": 150}}
+#: what the demo changes in the default configuration, so that it runs within 5 minutes on
+#: 2 cores: the thesis's model is fitted beside the structured one (the report compares
+#: them; 100 warm-up iterations), and evaluate's refits and comparison models run 2 chains
+#: x (100 warm-up + 150 draws) (posterior means and predictive intervals, not a convergence
+#: check).  The main structured fit keeps its 4 x 1,000 draws: with 500 a chain the largest
+#: R-hat of its ~1,900 monitored entries reaches 1.013 by chance (the demo must converge).
+DEMO_SETTINGS: dict[str, dict[str, Any]] = {
+    "infer": {"beside": "thesis", "mcmc": {"warmup": 100}},
+    "evaluate": {"refit_chains": 2, "refit_warmup": 100, "refit_draws": 150},
+}
+
+
+def apply_demo_settings(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` (a loaded configuration) with :data:`DEMO_SETTINGS` merged in, table by table."""
+    def merge(into: dict[str, Any], values: dict[str, Any]) -> None:
+        for key, value in values.items():
+            if isinstance(value, dict):
+                merge(into.setdefault(key, {}), value)
+            else:
+                into[key] = value
+
+    merge(cfg, DEMO_SETTINGS)
+    return cfg
 
 
 def demo(run: Path | str | None = None, *, seed: int | None = None, method: str | None = None,
@@ -182,8 +200,7 @@ def demo(run: Path | str | None = None, *, seed: int | None = None, method: str 
         raise InputError(f"{run}: exists and is not a folder")
     cfg = config if config is not None else load_config()
     if config is None:
-        for table, values in DEMO_SETTINGS.items():
-            cfg[table].update(values)
+        apply_demo_settings(cfg)
     if seed is not None:
         set_seed(cfg, seed)
     if method is not None:

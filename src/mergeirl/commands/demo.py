@@ -38,10 +38,9 @@ def main(args: argparse.Namespace) -> int:
         SimulateOptions.make({"n_vehicles": args.vehicles}, label=SimulateOptions.flag_of)
     cfg = load_config(args.config, {"infer.model": args.model})
     if args.config is None:  # the demo's own settings (mergeirl.pipeline.DEMO_SETTINGS)
-        from mergeirl.pipeline import DEMO_SETTINGS
+        from mergeirl.pipeline import apply_demo_settings
 
-        for table, values in DEMO_SETTINGS.items():
-            cfg[table].update(values)
+        apply_demo_settings(cfg)
     if args.seed is not None:
         set_seed(cfg, args.seed, name="--seed")  # checked here, before anything is written
     report = demo(args.run, seed=args.seed, method=args.method, n_vehicles=args.vehicles,

@@ -58,10 +58,13 @@ class VehicleCounts:
         from scipy import sparse
 
         C, D = policy_draws.shape[:2]
-        logp = np.log(np.maximum(policy_draws.reshape(C * D, -1)[:, self.entry], floor))
-        owner = sparse.csr_matrix((self.count, (np.arange(self.entry.size), self.vehicle_index)),
-                                  shape=(self.entry.size, self.vehicles.size))
-        return np.asarray(logp @ owner).reshape(C, D, self.vehicles.size)
+        flat = policy_draws.reshape(C * D, -1)
+        # the log of each policy entry once (M S A of them), not of every (vehicle, entry)
+        # pair: the counts matrix (vehicles x entries) then sums them per vehicle
+        logp = np.log(np.maximum(flat, floor))
+        owner = sparse.csr_matrix((self.count, (self.vehicle_index, self.entry)),
+                                  shape=(self.vehicles.size, flat.shape[1]))
+        return np.asarray(owner @ logp.T).T.reshape(C, D, self.vehicles.size)
 
 
 def datatree(posterior: dict[str, np.ndarray], stats: dict[str, np.ndarray], *,

@@ -127,12 +127,20 @@ def run_chain(chain: int, *, build: Callable[[Any, Any], Density], data: Any, op
 
 def _map_chains(job: Callable[..., Any], n: int, *, workers: int | None, scheduler: str | None,
                 progress: bool) -> Iterator[tuple[int, Any]]:
-    """Run chains through the shared backend, in order; in-process shows numpyro's bar."""
-    from mergeirl.inference.backends import map_blocks
+    """Run chains through the shared backend, in order.  In-process, the chains run on one
+    thread per core (JAX releases the GIL; each chain is a function of its own seed only, so
+    the draws are the same however many run at once) and every chain that starts a thread's
+    turn shows numpyro's bar."""
+    from mergeirl.inference.backends import available_cores, map_blocks
 
     if (workers is None or workers <= 1) and scheduler is None:
-        for i in range(n):
-            yield i, job(i, progress=progress)
+        threads = max(1, min(n, available_cores()))
+        if threads == 1:
+            for i in range(n):
+                yield i, job(i, progress=progress)
+            return
+        yield from map_blocks(lambda i: job(i, progress=progress and i % threads == 0), n,
+                              threads=threads, in_flight=threads, progress=False)
         return
     yield from map_blocks(job, n, workers=workers, scheduler=scheduler, progress=progress,
                           desc="mcmc chains")
@@ -152,6 +160,10 @@ def sample(build: Callable[[Any, Any], Density], data: Any, options: Any,
                             settings=settings, seed=seed)
     results = [r for _, r in _map_chains(job, settings.chains, workers=workers,
                                          scheduler=scheduler, progress=progress)]
+    # every chain compiled its own density's closures, which no later call can reuse; JAX
+    # keeps them cached, and over the many fits of an evaluation (learning curve, unseen
+    # cells) that grows by gigabytes.  No chain is running here.
+    jax_cpu().clear_caches()
     values = {k: np.stack([r["values"][k] for r in results]) for k in results[0]["values"]}
     stats = {k: np.stack([r["stats"][k] for r in results]) for k in results[0]["stats"]}
     scale_names = results[0]["scale_names"]

@@ -68,8 +68,9 @@ the prior-only directions form Neal's funnel in them; Betancourt & Girolami 2015
 default ``scales="fixed"`` sets them by empirical Bayes: the MAP of the log-scales under
 their half-normal prior of the Laplace approximation of ``log p(N | scales)``, with the
 field integrated out (gradient by the envelope theorem, ignoring the third derivative of
-the log-likelihood in ``log|F + Q|``; L-BFGS-B, a loose tolerance: the policy at visited
-cells hardly moves with the scales).  ``scale_values`` sets them by hand (SBC, tests).
+the log-likelihood in ``log|F + Q|``; L-BFGS-B with its first step one unit of log-variance,
+each inner Newton solve warm-started from the previous mode, ``eb_maxiter`` iterations: the
+policy at visited cells hardly moves with the scales).  ``scale_values`` sets them by hand (SBC, tests).
 The scales are then constants (``Density.scale_names`` is empty, ``derive`` still
 returns them per draw); ``prepare`` reports them with an approximate sd of each
 log-scale (L-BFGS's inverse-Hessian estimate; indicative only).  A large ``tau_eta``
@@ -103,6 +104,8 @@ __all__ = ["SCALE_MODES", "SCALE_NAMES", "Density", "StructuredOptions", "build"
            "prepare"]
 
 SCALE_NAMES = ("sigma_V", "tau_V", "sigma_eta", "tau_eta", "sigma_kappa", "tau_kappa")
+EB_FTOL = 0.05  # nats of the Laplace log marginal: smaller gains do not move the policy
+EB_PATIENCE = 2  # iterations
 JITTER = 1e-10  # relative, added to diagonals whose Cholesky would be singular to round-off
 
 
@@ -213,6 +216,15 @@ def _chol(A: np.ndarray) -> np.ndarray:
         return np.linalg.cholesky(A + JITTER * np.mean(np.diag(A)) * np.eye(A.shape[0]))
 
 
+def _chol_inverse(L: np.ndarray) -> np.ndarray:
+    """``(L L^T)^-1`` from the lower Cholesky factor (LAPACK potri: a third of the work of
+    solving against the identity)."""
+    inv, info = sla.lapack.dpotri(L, lower=1)
+    if info != 0:
+        return sla.cho_solve((L, True), np.eye(L.shape[0]))
+    return np.tril(inv) + np.tril(inv, -1).T
+
+
 def _sqrt_blocks(F: np.ndarray) -> np.ndarray:
     """Symmetric square roots of the PSD blocks F (C, K, K)."""
     w, U = np.linalg.eigh(F)
@@ -281,7 +293,7 @@ def posterior_mode(n: np.ndarray, H: np.ndarray, Sig: np.ndarray, temper: float,
 
 
 def _eb_terms(omega: np.ndarray, B: np.ndarray, n: np.ndarray, H: np.ndarray, temper: float,
-              scale_prior: float, a0: np.ndarray | None
+              scale_prior: float, h0: np.ndarray | None
               ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
     """Laplace log marginal posterior of the log-variances ``omega`` and its gradient.
 
@@ -295,13 +307,16 @@ def _eb_terms(omega: np.ndarray, B: np.ndarray, n: np.ndarray, H: np.ndarray, te
     """
     v = np.exp(omega)
     Sig = np.tensordot(v, B, axes=1)
+    # warm start from the previous mode h0 (the policy at the visited cells hardly moves
+    # with the scales): a0 = Sigma^-1 h0, one Cholesky instead of several Newton steps
+    a0 = None if h0 is None else sla.cho_solve((_chol(Sig), True), h0)
     h, a, LB, Fh = posterior_mode(n, H, Sig, temper, a0, tol=1e-4)
     C, K = n.shape[0], H.shape[1]
     ll = loglik_parts(h.reshape(C, K), n, H)[0]
     s = np.sqrt(v)
     J = (temper * ll - 0.5 * a @ h - np.log(np.diag(LB)).sum()
          + float((-(s**2) / (2 * scale_prior**2) + np.log(s)).sum()))
-    Binv = sla.cho_solve((LB, True), np.eye(LB.shape[0]))
+    Binv = _chol_inverse(LB)
     W = _sandwich(Fh, Binv)  # Fh B^-1 Fh + I: the I is removed below
     W[np.diag_indices_from(W)] -= 1.0
     dv = 0.5 * (np.einsum("p,jpq,q->j", a, B, a) - np.tensordot(B, W, axes=([1, 2], [0, 1])))
@@ -314,23 +329,40 @@ def empirical_bayes(B: np.ndarray, n: np.ndarray, H: np.ndarray, temper: float,
     """MAP log-variances of :func:`_eb_terms` by L-BFGS-B; returns (scales, approximate sd of
     each log-scale from L-BFGS's inverse-Hessian estimate, for reporting only, mode h*)."""
     cache: dict[bytes, tuple[float, np.ndarray, np.ndarray, np.ndarray]] = {}
-    state: dict[str, np.ndarray | None] = {"a": None}
+    state: dict[str, np.ndarray | None] = {"h": None}
 
     def fg(omega: np.ndarray) -> tuple[float, np.ndarray]:
         key = omega.tobytes()
         if key not in cache:
-            cache[key] = _eb_terms(omega, B, n, H, temper, scale_prior, state["a"])
-            state["a"] = cache[key][3]
+            cache[key] = _eb_terms(omega, B, n, H, temper, scale_prior, state["h"])
+            state["h"] = cache[key][2]
         J, g = cache[key][:2]
         return -J, -g
 
     omega0 = np.zeros(B.shape[0])  # every scale at the prior sd 1 (a start, not a result)
-    res = optimize.minimize(fg, omega0, jac=True, method="L-BFGS-B",
+    # With every variable bounded, L-BFGS-B's first step is the whole gradient (lnsrlb:
+    # stp = 1 when "boxed"), which throws the log-variances to their bounds, where the
+    # inner Newton needs its 100 iterations; dividing J by its gradient's norm at the start
+    # makes that first step one unit of log-variance (gtol is scaled to match).
+    scale = max(1.0, float(np.linalg.norm(fg(omega0)[1])))
+    # The gradient ignores the third derivative, so near the optimum the line searches stall
+    # on gains of a few hundredths of a nat; stop when EB_PATIENCE iterations in a row gained
+    # less than EB_FTOL nats (a relative ftol on |J| ~ 1e5 would stop far too early).
+    seen: list[float] = []
+
+    def stalled(intermediate_result: optimize.OptimizeResult) -> None:
+        seen.append(float(intermediate_result.fun) * scale)
+        if len(seen) > EB_PATIENCE and seen[-1 - EB_PATIENCE] - seen[-1] < EB_FTOL:
+            raise StopIteration
+
+    res = optimize.minimize(lambda w: tuple(x / scale for x in fg(w)), omega0, jac=True,
+                            method="L-BFGS-B", callback=stalled,
                             bounds=[(2 * np.log(1e-3), 2 * np.log(30.0))] * B.shape[0],
-                            options={"maxiter": maxiter, "gtol": 0.5, "ftol": 1e-6})
+                            options={"maxiter": maxiter, "gtol": 0.5 / scale, "ftol": 1e-12,
+                                     "maxls": 5})
     fg(res.x)
     h = cache[res.x.tobytes()][2]
-    sd = 0.5 * np.sqrt(np.clip(np.diag(res.hess_inv.todense()), 0.0, None))
+    sd = 0.5 * np.sqrt(np.clip(np.diag(res.hess_inv.todense()) / scale, 0.0, None))
     return np.exp(res.x / 2), sd, h
 
 
