@@ -303,7 +303,7 @@ def vehicle_loglik_draws(draws: np.ndarray, bounds: np.ndarray, frames: pd.DataF
     draws (chains, draws, M, S, A); at most ``max_draws`` evenly spaced draws per chain."""
     from mergeirl.inference.netcdf import VehicleCounts
 
-    C, D, M, S, A = draws.shape
+    D, S, A = draws.shape[1], draws.shape[3], draws.shape[4]
     keep_d = np.unique(np.linspace(0, D - 1, min(D, max_draws)).astype(np.int64))
     return VehicleCounts.of(frames, bounds, S, A).loglik(draws[:, keep_d])
 

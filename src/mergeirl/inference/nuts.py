@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -162,8 +163,11 @@ def sample(build: Callable[[Any, Any], Density], data: Any, options: Any,
                                          scheduler=scheduler, progress=progress)]
     # every chain compiled its own density's closures, which no later call can reuse; JAX
     # keeps them cached, and over the many fits of an evaluation (learning curve, unseen
-    # cells) that grows by gigabytes.  No chain is running here.
-    jax_cpu().clear_caches()
+    # cells) that grows by gigabytes.  No chain is running here.  (Chains that ran on Dask
+    # workers compiled nothing in this process: JAX is not imported just to clear it.)
+    jax = sys.modules.get("jax")
+    if jax is not None:
+        jax.clear_caches()
     values = {k: np.stack([r["values"][k] for r in results]) for k in results[0]["values"]}
     stats = {k: np.stack([r["stats"][k] for r in results]) for k in results[0]["stats"]}
     scale_names = results[0]["scale_names"]
