@@ -71,18 +71,57 @@ def test_driver_gives_the_same_chains_on_a_dask_cluster():
     np.testing.assert_array_equal(here.values["x"], there.values["x"])
 
 
-def test_chains_on_threads_match_one_after_another(monkeypatch):
-    # in-process, chains run on one thread per core; the draws must not depend on that
-    from mergeirl.inference import backends
-
+def test_chains_through_one_sampler_match_each_chain_on_its_own():
+    # in-process, the chains run one after another through one compiled sampler; each must
+    # get exactly the draws it gets when it runs alone (as on a Dask worker)
     data = {"mu": np.array([0.0, 1.0]), "sd": np.array([1.0, 0.3])}
     settings = nuts.NUTSSettings(chains=3, warmup=30, draws=20, max_tree_depth=3)
-    runs = {}
-    for cores in (1, 2):  # 2 threads for 3 chains: one thread runs two of them
-        monkeypatch.setattr(backends, "available_cores", lambda c=cores: c)
-        runs[cores] = nuts.sample(gaussian_build, data, None, settings, seed=4, progress=False)
-    np.testing.assert_array_equal(runs[1].values["x"], runs[2].values["x"])
-    np.testing.assert_array_equal(runs[1].stats["num_steps"], runs[2].stats["num_steps"])
+    together = nuts.sample(gaussian_build, data, None, settings, seed=4, progress=False)
+    for c in range(3):
+        alone = nuts.run_chain(c, build=gaussian_build, data=data, options=None,
+                               settings=settings, seed=4)
+        np.testing.assert_array_equal(together.values["x"][c], alone["values"]["x"])
+        np.testing.assert_array_equal(together.stats["num_steps"][c], alone["stats"]["num_steps"])
+    assert not np.array_equal(together.values["x"][0], together.values["x"][1])
+
+
+_CACHE_SCRIPT = """
+import sys, numpy as np
+from mergeirl.inference import nuts
+sys.path.insert(0, {tests!r})
+from test_nuts import gaussian_build
+data = {{"mu": np.array([0.0, 1.0]), "sd": np.array([1.0, 0.3])}}
+st = nuts.NUTSSettings(chains=2, warmup=20, draws=10, max_tree_depth=3)
+d = nuts.sample(gaussian_build, data, None, st, seed=5, progress=False)
+print(nuts._CACHE_DIR[0])
+print(repr(d.values["x"].ravel().tolist()))
+"""
+
+
+def test_compilation_cache_lasts_only_where_asked(tmp_path):
+    # by default JAX's compilation cache lives in a temporary folder removed at exit;
+    # MERGEIRL_JAX_CACHE keeps it; the draws are the same with a cold or a warm cache
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = _CACHE_SCRIPT.format(tests=str(Path(__file__).parent))
+
+    def run(env_extra):
+        env = {**os.environ, **env_extra}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                             text=True, check=True).stdout.splitlines()
+        return Path(out[-2]), out[-1]
+
+    temp_dir, draws = run({"MERGEIRL_JAX_CACHE": ""})
+    assert temp_dir.name.startswith("mergeirl-jax-") and not temp_dir.exists()
+    kept = tmp_path / "jax-cache"
+    first_dir, cold = run({"MERGEIRL_JAX_CACHE": str(kept)})
+    assert first_dir == kept and any(kept.iterdir())
+    _, warm = run({"MERGEIRL_JAX_CACHE": str(kept)})
+    assert cold == warm == draws
 
 
 def test_rank_normalised_diagnostics_on_known_draws():
@@ -103,6 +142,50 @@ def test_rank_normalised_diagnostics_on_known_draws():
     const[1, :, 1] = 1.0
     r = dg.rank_rhat(const)
     assert r[0] == 1.0 and r[1] > 1e3
+
+
+@pytest.mark.parametrize("chains, draws", [(4, 1000), (2, 150), (3, 101), (1, 40), (2, 9),
+                                           (4, 5)])
+def test_vectorised_diagnostics_match_arviz(chains, draws):
+    # the vectorised R-hat and ESS must give ArviZ's numbers, quantity by quantity: iid,
+    # strongly and negatively autocorrelated, shifted, discrete (ties) and constant draws
+    from arviz_stats.base import array_stats
+
+    rng = np.random.default_rng(chains * 1000 + draws)
+    k = 7
+    x = rng.normal(size=(chains, draws, k))
+    for t in range(1, draws):
+        x[:, t, 1] = 0.95 * x[:, t - 1, 1] + rng.normal(size=chains)
+        x[:, t, 2] = -0.7 * x[:, t - 1, 2] + rng.normal(size=chains)
+    x[0, :, 3] += 1.5
+    x[:, :, 4] = rng.integers(0, 3, size=(chains, draws))  # ties
+    x[:, :, 5] = rng.exponential(size=(chains, draws)) ** 3  # heavy right tail
+    x[:, :, 6] = 2.0  # constant
+    q = np.moveaxis(x, 2, 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ref_r = np.asarray(array_stats.rhat(q, chain_axis=-2, draw_axis=-1))
+        ref_b = np.asarray(array_stats.ess(q, chain_axis=-2, draw_axis=-1, method="bulk"))
+        ref_t = np.asarray(array_stats.ess(q, chain_axis=-2, draw_axis=-1, method="tail",
+                                           prob=0.05))
+    moves = np.arange(k) != 6
+    r = dg.rank_rhat(x)
+    if chains >= 2:
+        np.testing.assert_allclose(r[moves], ref_r[moves], rtol=1e-10)
+    else:
+        assert np.isinf(r[moves]).all() and np.isnan(ref_r[moves]).all()
+    assert r[6] == 1.0
+    np.testing.assert_allclose(dg.ess(x, "bulk")[moves], ref_b[moves], rtol=1e-9)
+    np.testing.assert_allclose(dg.ess(x, "tail")[moves], ref_t[moves], rtol=1e-9)
+    assert dg.ess(x, "bulk")[6] == chains * draws
+
+
+def test_diagnostics_of_quantities_with_nan():
+    x = np.random.default_rng(2).normal(size=(2, 50, 2))
+    x[1, 7, 0] = np.nan
+    assert np.isinf(dg.rank_rhat(x)[0]) and dg.ess(x, "bulk")[0] == 0.0
+    assert np.isfinite(dg.rank_rhat(x)[1]) and dg.ess(x, "bulk")[1] > 0
+    with pytest.raises(ValueError, match="bulk or tail"):
+        dg.ess(x, "mean")
 
 
 def test_ebfmi_separates_random_walk_energy_from_independent_energy():

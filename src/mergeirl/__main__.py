@@ -1,3 +1,4 @@
 from mergeirl.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":  # guarded: worker processes (spawn) import this module again
+    raise SystemExit(main())

@@ -156,7 +156,13 @@ def ebfmi(energy: np.ndarray) -> np.ndarray:
         return np.where(den > 0, num / den, np.nan)
 
 
-# -- rank-normalised diagnostics (Vehtari et al. 2021), through ArviZ's array functions ------
+# -- rank-normalised diagnostics (Vehtari et al. 2021), vectorised over quantities -----------
+#
+# ArviZ's array functions (arviz_stats.base.array_stats.rhat / .ess) loop over quantities in
+# Python, about 1 ms each: 9 s for the 1,918 policy entries of one 4 x 1,000 fit.  The
+# functions below do the same arithmetic on every quantity at once (the same split, ranks,
+# Blom offsets, FFT autocovariance and Geyer truncation); tests/test_nuts.py checks them
+# against ArviZ's to round-off.
 
 # Vehtari et al. (2021), Sec. 4: R-hat below 1.01 and bulk and tail ESS above 400 (100 a
 # chain for 4 chains) before the draws' summaries are trusted.
@@ -164,6 +170,7 @@ RHAT_STRICT = 1.01
 ESS_STRICT = 400.0
 DIVERGENCE_SHARE_OK = 0.001
 EBFMI_OK = 0.3
+_MIN_DRAWS = 4  # ArviZ's minimum draws a chain (fewer: nan)
 
 
 def _chains_first(draws: np.ndarray) -> np.ndarray:
@@ -172,34 +179,150 @@ def _chains_first(draws: np.ndarray) -> np.ndarray:
     return x.reshape(x.shape[0], x.shape[1], -1)
 
 
-def _per_quantity(name: str, draws: np.ndarray, **kwargs: Any
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """ArviZ's array function ``name`` over each quantity of ``draws`` (chains, draws, ...):
-    ``(values (K,), flat (K,): the quantity never moves, the (chains, draws, K) draws)``."""
-    from arviz_stats.base import array_stats
+def _quantities_first(draws: np.ndarray) -> np.ndarray:
+    """(K, chains, draws) float64 with the quantity flattened (K >= 1)."""
+    return np.ascontiguousarray(np.moveaxis(_chains_first(draws), 2, 0))
 
-    x = _chains_first(draws)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        v = np.asarray(getattr(array_stats, name)(np.moveaxis(x, 2, 0), chain_axis=-2,
-                                                  draw_axis=-1, **kwargs))
-    return v, np.ptp(x.reshape(-1, x.shape[2]), axis=0) == 0, x
+
+def _split(x: np.ndarray) -> np.ndarray:
+    """Split each chain in halves (the middle draw of an odd count dropped): (K, 2C, n // 2)."""
+    half = x.shape[2] // 2
+    return np.concatenate([x[:, :, :half], x[:, :, x.shape[2] - half:]], axis=1)
+
+
+def _ranks(flat: np.ndarray) -> np.ndarray:
+    """Ranks 1..M along each row of ``flat`` (K, M), ties averaged (scipy's "average")."""
+    K, M = flat.shape
+    order = np.argsort(flat, axis=1)
+    v = np.take_along_axis(flat, order, axis=1)
+    first = np.ones((K, M), dtype=bool)  # where a run of equal sorted values starts
+    first[:, 1:] = v[:, 1:] != v[:, :-1]
+    starts = np.flatnonzero(first)  # flat positions; every row starts a run
+    ends = np.append(starts[1:], K * M) - 1
+    run = np.cumsum(first.ravel()) - 1
+    avg = ((starts + ends) / 2.0 - np.repeat(np.arange(K) * M, first.sum(axis=1)) + 1.0)[run]
+    ranks = np.empty_like(flat)
+    np.put_along_axis(ranks, order, avg.reshape(K, M), axis=1)
+    return ranks
+
+
+def _z_scale(x: np.ndarray) -> np.ndarray:
+    """Normal scores of the pooled ranks of each quantity (Vehtari et al. 2021, Eq. 14; ties
+    averaged, Blom's offset 3/8)."""
+    from scipy import special
+
+    flat = x.reshape(x.shape[0], -1)
+    n = flat.shape[1]
+    return special.ndtri((_ranks(flat) - 0.375) / (n + 0.25)).reshape(x.shape)
+
+
+def _split_rhat(x: np.ndarray) -> np.ndarray:
+    """Potential scale reduction of each quantity of ``x`` (K, chains, n) (BDA3 Eq. 11.4)."""
+    n = x.shape[2]
+    between = n * np.var(x.mean(axis=2), axis=1, ddof=1)
+    within = np.var(x, axis=2, ddof=1).mean(axis=1)
+    return np.sqrt((between / within + n - 1) / n)
+
+
+def _autocov(x: np.ndarray) -> np.ndarray:
+    """Autocovariance at every lag along the last axis (FFT; divided by n, as ArviZ)."""
+    from scipy.fft import irfft, next_fast_len, rfft
+
+    n = x.shape[-1]
+    m = next_fast_len(2 * n)
+    f = rfft(x - x.mean(axis=-1, keepdims=True), n=m, axis=-1)
+    return irfft(f * np.conjugate(f), n=m, axis=-1)[..., :n] / n
+
+
+def _geyer_ess(x: np.ndarray) -> np.ndarray:
+    """Effective sample size of each quantity of ``x`` (K, chains, n), Geyer's initial
+    monotone sequence estimator as in Stan and ArviZ (Vehtari et al. 2021, Eqs. 10-11)."""
+    K, C, n = x.shape
+    acov = _autocov(x)
+    mean_var = acov[:, :, 0].mean(axis=1) * n / (n - 1.0)
+    var_plus = mean_var * (n - 1.0) / n
+    if C > 1:
+        var_plus = var_plus + np.var(x.mean(axis=2), axis=1, ddof=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = 1.0 - (mean_var[:, None] - acov.mean(axis=1)) / var_plus[:, None]  # (K, n)
+    rho[:, 0] = 1.0
+    # pairs P_j = rho[2j] + rho[2j+1]; pair j >= 1 is formed while 2j + 2 < n and the sum of
+    # pair j - 1 is positive; J is the first pair not formed
+    n_pairs = max((n - 1) // 2, 1)  # pairs 0 .. n_pairs - 1 may be formed
+    pairs = rho[:, 0:2 * n_pairs:2] + rho[:, 1:2 * n_pairs:2]
+    stop = np.ones((K, n_pairs + 1), dtype=bool)
+    stop[:, 1:n_pairs] = ~(pairs[:, :n_pairs - 1] > 0)
+    stop[:, n_pairs] = True
+    stop[:, 0] = False
+    J = np.argmax(stop, axis=1)  # >= 1
+    j = np.arange(n_pairs)[None, :]
+    # pairs 0 .. J - 2 kept, made monotone (a cumulative minimum of their sums)
+    kept = np.where(j <= (J - 2)[:, None], pairs, np.inf)
+    mono = np.minimum.accumulate(kept, axis=1)
+    total = np.where(j <= (J - 2)[:, None], mono, 0.0).sum(axis=1)
+    # the last formed pair's first member (pair J - 1; for J = 1 the 1 at lag 0)
+    last_even = rho[np.arange(K), 2 * (J - 1)]
+    last_sum = pairs[np.arange(K), J - 1]
+    extra = np.where(last_even > 0, last_even,
+                     np.where((J > 1) & (last_sum >= 0), last_even, 0.0))
+    size = float(C * n)
+    tau = np.maximum(-1.0 + 2.0 * total + extra, 1.0 / np.log10(size))
+    finite = np.isfinite(rho).all(axis=1) & np.isfinite(var_plus)
+    const = np.ptp(x.reshape(K, -1), axis=1) < np.finfo(np.float64).resolution
+    return np.where(const, size, np.where(finite, size / tau, np.nan))
+
+
+def _valid(x: np.ndarray, min_chains: int) -> np.ndarray:
+    """Which quantities ArviZ would compute: no nan, enough chains and draws."""
+    ok = ~np.isnan(x).any(axis=(1, 2))
+    return ok & (x.shape[1] >= min_chains) & (x.shape[2] >= _MIN_DRAWS)
+
+
+def rank_diagnostics(draws: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rank-normalised split R-hat, bulk ESS and tail ESS of each quantity of ``draws``
+    (chains, draws, ...), each (K,), in one pass (R-hat and bulk ESS share the ranks).
+
+    R-hat is the larger of the bulk and the folded version (Vehtari et al. 2021, Eq. 14; inf
+    with one chain); the tail ESS the smaller of the 5% and 95% quantiles' (Sec. 4.3).  A
+    quantity that never moves gets R-hat 1 if the chains agree on it (inf if not) and ESS the
+    number of draws; one with a nan gets R-hat inf and ESS 0."""
+    x = _quantities_first(draws)
+    K = x.shape[0]
+    flat = np.ptp(x.reshape(K, -1), axis=1) == 0
+    r, e_bulk, e_tail = np.full(K, np.nan), np.full(K, np.nan), np.full(K, np.nan)
+    valid = _valid(x, 1)
+    if valid.any():
+        xv = x[valid]
+        s = _split(xv)
+        z = _z_scale(s)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            e_bulk[valid] = _geyer_ess(z)
+            q = np.quantile(xv.reshape(xv.shape[0], -1), [0.05, 0.95], axis=1)  # (2, K)
+            e_tail[valid] = np.minimum(
+                *(_geyer_ess(_split((xv <= qk[:, None, None]).astype(np.float64))) for qk in q))
+            if x.shape[1] >= 2:
+                folded = np.abs(s - np.median(s.reshape(s.shape[0], -1), axis=1)[:, None, None])
+                r[valid] = np.maximum(_split_rhat(z), _split_rhat(_z_scale(folded)))
+    n = float(x.shape[1] * x.shape[2])
+
+    def ess_of(e: np.ndarray) -> np.ndarray:
+        return np.where(flat, n, np.where(np.isfinite(e), e, 0.0))
+
+    return np.where(flat, 1.0, np.where(np.isfinite(r), r, np.inf)), ess_of(e_bulk), ess_of(e_tail)
 
 
 def rank_rhat(draws: np.ndarray) -> np.ndarray:
-    """Rank-normalised split R-hat (Vehtari et al. 2021, Eq. 14, the larger of the bulk and
-    the folded version) of each quantity of ``draws`` (chains, draws, ...) -> (K,).  A
-    quantity that never moves in any chain gets 1 if the chains agree on it, inf if not."""
-    r, flat, _ = _per_quantity("rhat", draws)
-    return np.where(flat, 1.0, np.where(np.isfinite(r), r, np.inf))
+    """Rank-normalised split R-hat of each quantity of ``draws`` (chains, draws, ...) -> (K,);
+    see :func:`rank_diagnostics`."""
+    return rank_diagnostics(draws)[0]
 
 
 def ess(draws: np.ndarray, method: str = "bulk") -> np.ndarray:
-    """Bulk or tail effective sample size (Vehtari et al. 2021, Sec. 4.3) of each quantity of
-    ``draws`` (chains, draws, ...) -> (K,); a constant quantity gets the number of draws."""
-    # the tail ESS is the smaller of the 5% and 95% quantiles' (Vehtari et al. 2021)
-    e, flat, x = _per_quantity("ess", draws, method=method,
-                               prob=0.05 if method == "tail" else None)
-    return np.where(flat, float(x.shape[0] * x.shape[1]), np.where(np.isfinite(e), e, 0.0))
+    """Bulk or tail effective sample size of each quantity of ``draws`` (chains, draws, ...)
+    -> (K,); see :func:`rank_diagnostics`."""
+    if method not in ("bulk", "tail"):
+        raise ValueError(f"method: must be bulk or tail, got {method!r}")
+    return rank_diagnostics(draws)[1 if method == "bulk" else 2]
 
 
 def nuts_convergence(policy: np.ndarray, scales: dict[str, np.ndarray],
@@ -212,16 +335,18 @@ def nuts_convergence(policy: np.ndarray, scales: dict[str, np.ndarray],
     out: dict[str, Any] = {"monitored_entries": int(np.asarray(policy).shape[2])}
     n_chains, n_draws = np.asarray(policy).shape[:2]
     if out["monitored_entries"]:
-        out["policy_rhat_max"] = float(rank_rhat(policy).max())
-        out["policy_ess_min"] = float(ess(policy, "bulk").min())
-        out["policy_ess_tail_min"] = float(ess(policy, "tail").min())
+        r, e_bulk, e_tail = rank_diagnostics(policy)
+        out["policy_rhat_max"] = float(r.max())
+        out["policy_ess_min"] = float(e_bulk.min())
+        out["policy_ess_tail_min"] = float(e_tail.min())
     else:
         out.update(policy_rhat_max=float("nan"), policy_ess_min=float("nan"),
                    policy_ess_tail_min=float("nan"))
     per_scale = {}
     for name, d in scales.items():
-        per_scale[name] = {"rhat": rank_rhat(d).tolist(), "ess_bulk": ess(d, "bulk").tolist(),
-                           "ess_tail": ess(d, "tail").tolist(),
+        r, e_bulk, e_tail = rank_diagnostics(d)
+        per_scale[name] = {"rhat": r.tolist(), "ess_bulk": e_bulk.tolist(),
+                           "ess_tail": e_tail.tolist(),
                            "mean": _chains_first(d).mean(axis=(0, 1)).tolist(),
                            "sd": _chains_first(d).std(axis=(0, 1)).tolist()}
     out["scales"] = per_scale

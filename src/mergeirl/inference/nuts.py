@@ -23,7 +23,7 @@ import functools
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,13 +85,50 @@ class Draws:
 
 
 def jax_cpu() -> Any:
-    """JAX in double precision on the CPU, one host device (set before JAX is first used)."""
+    """JAX in double precision on the CPU, one host device (set before JAX is first used),
+    with a compilation cache (:func:`compilation_cache`)."""
     os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
     import jax
 
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_platform_name", "cpu")
+    compilation_cache(jax)
     return jax
+
+
+_CACHE_DIR: list[str] = []
+
+
+def compilation_cache(jax: Any) -> str | None:
+    """Turn on JAX's persistent compilation cache for this process; returns its folder.
+
+    numpyro compiles a chain's sampler again for every chain (fresh closures), some 100 XLA
+    programs and about 3 s a chain; the programs are the same for every chain of a fit (and
+    for every fit of the same shapes), so with the cache every chain after the first loads
+    them.  The folder is a temporary one, removed when the process exits, unless the
+    environment variable ``MERGEIRL_JAX_CACHE`` names a lasting one; a cache folder the user
+    has configured for JAX is left as it is.  Loaded programs are the compiled ones: the
+    draws are the same with and without the cache.
+    """
+    if _CACHE_DIR:
+        return _CACHE_DIR[0]
+    if jax.config.jax_compilation_cache_dir:
+        return None
+    import atexit
+    import shutil
+    import tempfile
+
+    path = os.environ.get("MERGEIRL_JAX_CACHE", "")
+    if path:
+        os.makedirs(path, exist_ok=True)
+    else:
+        path = tempfile.mkdtemp(prefix="mergeirl-jax-")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    # most of a sampler's programs compile in well under JAX's default threshold of 1 s
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    _CACHE_DIR.append(path)
+    return path
 
 
 def chain_seed(seed: int, chain: int) -> int:
@@ -126,25 +163,35 @@ def run_chain(chain: int, *, build: Callable[[Any, Any], Density], data: Any, op
             "scale_names": tuple(density.scale_names)}
 
 
-def _map_chains(job: Callable[..., Any], n: int, *, workers: int | None, scheduler: str | None,
-                progress: bool) -> Iterator[tuple[int, Any]]:
-    """Run chains through the shared backend, in order.  In-process, the chains run on one
-    thread per core (JAX releases the GIL; each chain is a function of its own seed only, so
-    the draws are the same however many run at once) and every chain that starts a thread's
-    turn shows numpyro's bar."""
-    from mergeirl.inference.backends import available_cores, map_blocks
+def run_chains(n: int, *, build: Callable[[Any, Any], Density], data: Any, options: Any,
+               settings: NUTSSettings, seed: int, progress: bool = False
+               ) -> list[dict[str, Any]]:
+    """Chains ``0 .. n - 1`` one after another in this process, as :func:`run_chain` runs each
+    (same starts, keys and draws), but through one density and one compiled sampler: building
+    and compiling a chain's sampler costs several seconds, more than running a chain on
+    another thread saves (JAX already spreads one chain's linear algebra over the cores, and
+    a Python potential holds the GIL)."""
+    if n == 1:
+        return [run_chain(0, build=build, data=data, options=options, settings=settings,
+                          seed=seed, progress=progress)]
+    jax = jax_cpu()
+    import jax.numpy as jnp
+    from numpyro.infer import MCMC, NUTS
 
-    if (workers is None or workers <= 1) and scheduler is None:
-        threads = max(1, min(n, available_cores()))
-        if threads == 1:
-            for i in range(n):
-                yield i, job(i, progress=progress)
-            return
-        yield from map_blocks(lambda i: job(i, progress=progress and i % threads == 0), n,
-                              threads=threads, in_flight=threads, progress=False)
-        return
-    yield from map_blocks(job, n, workers=workers, scheduler=scheduler, progress=progress,
-                          desc="mcmc chains")
+    density = build(data, options)
+    kernel = NUTS(potential_fn=density.potential, max_tree_depth=settings.max_tree_depth,
+                  target_accept_prob=settings.target_accept, dense_mass=settings.dense_mass)
+    mc = MCMC(kernel, num_warmup=settings.warmup, num_samples=settings.draws, num_chains=n,
+              progress_bar=progress, chain_method="sequential")
+    starts = [density.init(start_rng(seed, c)) for c in range(n)]
+    init = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *starts)
+    keys = jnp.stack([jax.random.PRNGKey(chain_seed(seed, c)) for c in range(n)])
+    mc.run(keys, init_params=init, extra_fields=STAT_FIELDS)
+    samples = mc.get_samples(group_by_chain=True)
+    fields = mc.get_extra_fields(group_by_chain=True)
+    return [{"values": density.derive(jax.tree_util.tree_map(lambda v, c=c: v[c], samples)),
+             "stats": {k: np.asarray(v[c]) for k, v in fields.items()},
+             "scale_names": tuple(density.scale_names)} for c in range(n)]
 
 
 def sample(build: Callable[[Any, Any], Density], data: Any, options: Any,
@@ -156,11 +203,18 @@ def sample(build: Callable[[Any, Any], Density], data: Any, options: Any,
     and ``options``).  ``workers``/``scheduler`` change where chains run, not what they
     return.
     """
+    from mergeirl.inference.backends import map_blocks
+
     t0 = time.perf_counter()
-    job = functools.partial(run_chain, build=build, data=data, options=options,
-                            settings=settings, seed=seed)
-    results = [r for _, r in _map_chains(job, settings.chains, workers=workers,
-                                         scheduler=scheduler, progress=progress)]
+    if (workers is None or workers <= 1) and scheduler is None:
+        results = run_chains(settings.chains, build=build, data=data, options=options,
+                             settings=settings, seed=seed, progress=progress)
+    else:
+        job = functools.partial(run_chain, build=build, data=data, options=options,
+                                settings=settings, seed=seed)
+        results = [r for _, r in map_blocks(job, settings.chains, workers=workers,
+                                            scheduler=scheduler, progress=progress,
+                                            desc="mcmc chains")]
     # every chain compiled its own density's closures, which no later call can reuse; JAX
     # keeps them cached, and over the many fits of an evaluation (learning curve, unseen
     # cells) that grows by gigabytes.  No chain is running here.  (Chains that ran on Dask
