@@ -93,14 +93,15 @@ from test_nuts import gaussian_build
 data = {{"mu": np.array([0.0, 1.0]), "sd": np.array([1.0, 0.3])}}
 st = nuts.NUTSSettings(chains=2, warmup=20, draws=10, max_tree_depth=3)
 d = nuts.sample(gaussian_build, data, None, st, seed=5, progress=False)
-print(nuts._CACHE_DIR[0])
+print(nuts._CACHE_DIR[0] or ".")
 print(repr(d.values["x"].ravel().tolist()))
 """
 
 
 def test_compilation_cache_lasts_only_where_asked(tmp_path):
     # by default JAX's compilation cache lives in a temporary folder removed at exit;
-    # MERGEIRL_JAX_CACHE keeps it; the draws are the same with a cold or a warm cache
+    # MERGEIRL_JAX_CACHE keeps it (or turns it off); the draws are the same with no cache,
+    # a cold one or a warm one
     import os
     import subprocess
     import sys
@@ -117,6 +118,8 @@ def test_compilation_cache_lasts_only_where_asked(tmp_path):
 
     temp_dir, draws = run({"MERGEIRL_JAX_CACHE": ""})
     assert temp_dir.name.startswith("mergeirl-jax-") and not temp_dir.exists()
+    off_dir, off = run({"MERGEIRL_JAX_CACHE": "off"})
+    assert off_dir == Path("") and off == draws
     kept = tmp_path / "jax-cache"
     first_dir, cold = run({"MERGEIRL_JAX_CACHE": str(kept)})
     assert first_dir == kept and any(kept.iterdir())

@@ -290,13 +290,23 @@ def read_json(path: Path | str) -> dict[str, Any]:
 
 def save_npz(path: Path | str, **arrays: Any) -> Path:
     """``np.savez_compressed`` atomically, with the package version stored as ``mergeirl_version``."""
+    return _save_npz(Path(path), arrays, np.savez_compressed)
+
+
+def save_npz_uncompressed(path: Path | str, **arrays: Any) -> Path:
+    """:func:`save_npz` without compression (``np.savez``): for draws, which zlib shrinks by a
+    tenth at several seconds per hundred megabytes."""
+    return _save_npz(Path(path), arrays, np.savez)
+
+
+def _save_npz(path: Path, arrays: dict[str, Any], save: Any) -> Path:
     arrays.setdefault("mergeirl_version", np.array(__version__))
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+            save(fh, **arrays)
 
-    return _atomic(Path(path), write)
+    return _atomic(path, write)
 
 
 def write_parquet(path: Path | str, df: Any, metadata: dict[str, str] | None = None) -> Path:

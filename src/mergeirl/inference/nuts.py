@@ -97,6 +97,10 @@ def jax_cpu() -> Any:
 
 
 _CACHE_DIR: list[str] = []
+# programs that compile faster than this are not written: a sampler's few large programs
+# (1-3 s each) are what the cache is for, and writing every small one cost more than it saved
+# over many small fits (0: the SBC test 109 s instead of 88 s without a cache; 0.3: 92 s)
+CACHE_MIN_COMPILE_S = 0.3
 
 
 def compilation_cache(jax: Any) -> str | None:
@@ -106,27 +110,27 @@ def compilation_cache(jax: Any) -> str | None:
     programs and about 3 s a chain; the programs are the same for every chain of a fit (and
     for every fit of the same shapes), so with the cache every chain after the first loads
     them.  The folder is a temporary one, removed when the process exits, unless the
-    environment variable ``MERGEIRL_JAX_CACHE`` names a lasting one; a cache folder the user
-    has configured for JAX is left as it is.  Loaded programs are the compiled ones: the
-    draws are the same with and without the cache.
+    environment variable ``MERGEIRL_JAX_CACHE`` names a lasting one (``off``: no cache); a
+    cache folder the user has configured for JAX is left as it is.  Loaded programs are the
+    compiled ones: the draws are the same with and without the cache.
     """
     if _CACHE_DIR:
-        return _CACHE_DIR[0]
-    if jax.config.jax_compilation_cache_dir:
+        return _CACHE_DIR[0] or None
+    path = os.environ.get("MERGEIRL_JAX_CACHE", "")
+    if jax.config.jax_compilation_cache_dir or path == "off":
+        _CACHE_DIR.append("")
         return None
     import atexit
     import shutil
     import tempfile
 
-    path = os.environ.get("MERGEIRL_JAX_CACHE", "")
     if path:
         os.makedirs(path, exist_ok=True)
     else:
         path = tempfile.mkdtemp(prefix="mergeirl-jax-")
         atexit.register(shutil.rmtree, path, ignore_errors=True)
     jax.config.update("jax_compilation_cache_dir", path)
-    # most of a sampler's programs compile in well under JAX's default threshold of 1 s
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     _CACHE_DIR.append(path)
     return path
 

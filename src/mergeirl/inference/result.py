@@ -45,10 +45,11 @@ def write_model_posterior(run: Path | str, result: Posterior, *, bounds: np.ndar
     """Write only ``posterior_model-NAME.npz`` of ``result`` (a model fitted beside the main
     one: the report draws it side by side, nothing else reads it)."""
     from mergeirl import runfolder as rf
-    from mergeirl.io import save_npz
+    from mergeirl.io import save_npz_uncompressed
 
     light = _light(_arrays(result, bounds, N))
-    return save_npz(Path(run) / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz", **light)
+    return save_npz_uncompressed(Path(run) / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz",
+                                 **light)
 
 
 def _arrays(result: Posterior, bounds: np.ndarray, N: np.ndarray) -> dict[str, np.ndarray]:
@@ -74,7 +75,7 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
     whether they still match the run.
     """
     from mergeirl import runfolder as rf
-    from mergeirl.io import remove, save_npz, write_json
+    from mergeirl.io import remove, save_npz_uncompressed, write_json
 
     run = Path(run)
     summary = result.summary()
@@ -83,9 +84,11 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
                     "frames_per_task": np.asarray(N).sum(axis=(1, 2)).astype(int).tolist()})
     summary.update(extra or {})
     arrays = _arrays(result, bounds, N)
-    save_npz(run / rf.POSTERIOR_NPZ, **arrays)
+    # draws are incompressible: zlib took 6 s of the demo's infer for a tenth of the size
+    save_npz_uncompressed(run / rf.POSTERIOR_NPZ, **arrays)
     # the latest fit of each model stays beside it, for the report's side-by-side figures
-    save_npz(run / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz", **_light(arrays))
+    save_npz_uncompressed(run / f"{rf.MODEL_POSTERIOR_PREFIX}{result.model}.npz",
+                          **_light(arrays))
     draws = getattr(result, "draws", None)
     nc = run / rf.POSTERIOR_NC
     if draws is not None:
