@@ -297,7 +297,7 @@ def _kill_in(run: Path, target: str, body: str) -> None:
 def test_a_killed_stage_leaves_the_folder_byte_identical(run: Path) -> None:
     before = {k: v for k, v in hashes(run).items()}
     # killed after posterior.npz and posterior_model-thesis.npz were written
-    _kill_in(run, "save_npz", "out = real(*a, **kw)\n"
+    _kill_in(run, "_save_npz", "out = real(*a, **kw)\n"
              "    if Path(a[0]).name.startswith('posterior_model'):\n"
              "        os.kill(os.getpid(), signal.SIGKILL)\n"
              "    return out")
