@@ -207,21 +207,26 @@ def test_demo_then_run_from_files_to_findings(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_path, capsys):
+def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_path):
     """The README's demo (`mergeirl demo`, default data and model) ends with the report's
     path; its structured model converges (no warning), the thesis's model is fitted beside
     it, and on the simulated 3-section data the model fitted on the training vehicles beats
     uniform and pooled on the held-out vehicles and is within 2% of the true policies'
     log-likelihood per step on the same vehicles."""
     import json
+    import subprocess
+    import sys
 
     run = tmp_path / "demo"
-    assert cli_main(["demo", "--run", str(run)]) == 0
-    captured = capsys.readouterr()
-    assert captured.out.strip().splitlines()[-1] == str(run / "report.html")
-    assert "[5/5] report done" in captured.err  # progress, one line per stage
-    assert "not converged" not in captured.err
-    assert not [ln for ln in captured.err.splitlines() if ln.startswith("warning:")]
+    # a fresh interpreter, as a user runs it (and without the state the suite's other tests
+    # leave in this one, in which the demo ran a fifth slower)
+    captured = subprocess.run([sys.executable, "-m", "mergeirl", "demo", "--run", str(run)],
+                              capture_output=True, text=True, timeout=1500)
+    assert captured.returncode == 0, captured.stderr[-3000:]
+    assert captured.stdout.strip().splitlines()[-1] == str(run / "report.html")
+    assert "[5/5] report done" in captured.stderr  # progress, one line per stage
+    assert "not converged" not in captured.stderr
+    assert not [ln for ln in captured.stderr.splitlines() if ln.startswith("warning:")]
     assert (run / "report.html").stat().st_size > 100_000
 
     ev = json.loads((run / "evaluation.json").read_text())
