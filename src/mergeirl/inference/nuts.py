@@ -6,8 +6,9 @@ A model module provides two functions (in the spirit of blackjax's ``init`` / ``
   density needs as plain numpy arrays (picklable: it travels to Dask workers);
 * ``build(data, options) -> Density`` -- called once per chain, where the chain runs.
 
-:func:`sample` runs the chains through :mod:`mergeirl.inference.backends` (in this
-process, on a local Dask cluster, or on a remote one) and returns :class:`Draws`: every
+:func:`sample` runs the chains in this process (:func:`run_chains`: one after another
+through one compiled sampler) or, through :mod:`mergeirl.inference.backends`, on a local
+Dask cluster or a remote one, and returns :class:`Draws`: every
 quantity the model's ``derive`` computes, per chain and draw, and NUTS's statistics.  Each
 chain depends only on ``(seed, chain)``: its start is drawn from
 ``SeedSequence(seed, spawn_key=(chain, 1))`` and its NUTS key from :func:`chain_seed`, so the
