@@ -108,9 +108,8 @@ def compilation_cache(jax: Any) -> str | None:
     """Turn on JAX's persistent compilation cache for this process; returns its folder.
 
     numpyro compiles a chain's sampler again for every chain (fresh closures), some 100 XLA
-    programs and about 3 s a chain; the programs are the same for every chain of a fit (and
-    for every fit of the same shapes), so with the cache every chain after the first loads
-    them.  The folder is a temporary one, removed when the process exits, unless the
+    programs and about 3 s a chain; the programs are the same for every chain of a fit, so
+    with the cache every chain after the first loads them.  The folder is a temporary one, removed when the process exits, unless the
     environment variable ``MERGEIRL_JAX_CACHE`` names a lasting one (``off``: no cache); a
     cache folder the user has configured for JAX is left as it is.  Loaded programs are the
     compiled ones: the draws are the same with and without the cache.
@@ -150,22 +149,7 @@ def run_chain(chain: int, *, build: Callable[[Any, Any], Density], data: Any, op
               settings: NUTSSettings, seed: int, progress: bool = False
               ) -> dict[str, Any]:
     """One chain: ``{"values": derived draws, "stats": NUTS statistics}`` (draws first)."""
-    jax = jax_cpu()
-    import jax.numpy as jnp
-    from numpyro.infer import MCMC, NUTS
-
-    density = build(data, options)
-    kernel = NUTS(potential_fn=density.potential, max_tree_depth=settings.max_tree_depth,
-                  target_accept_prob=settings.target_accept, dense_mass=settings.dense_mass)
-    mc = MCMC(kernel, num_warmup=settings.warmup, num_samples=settings.draws, num_chains=1,
-              progress_bar=progress, chain_method="sequential")
-    init = jax.tree_util.tree_map(jnp.asarray, density.init(start_rng(seed, chain)))
-    mc.run(jax.random.PRNGKey(chain_seed(seed, chain)), init_params=init,
-           extra_fields=STAT_FIELDS)
-    samples = mc.get_samples()
-    stats = {k: np.asarray(v) for k, v in mc.get_extra_fields().items()}
-    return {"values": density.derive(samples), "stats": stats,
-            "scale_names": tuple(density.scale_names)}
+    return _chains(build, data, options, [chain], settings, seed, progress)[0]
 
 
 def run_chains(n: int, *, build: Callable[[Any, Any], Density], data: Any, options: Any,
@@ -176,27 +160,35 @@ def run_chains(n: int, *, build: Callable[[Any, Any], Density], data: Any, optio
     and compiling a chain's sampler costs several seconds, more than running a chain on
     another thread saves (JAX already spreads one chain's linear algebra over the cores, and
     a Python potential holds the GIL)."""
-    if n == 1:
-        return [run_chain(0, build=build, data=data, options=options, settings=settings,
-                          seed=seed, progress=progress)]
-    jax = jax_cpu()
+    return _chains(build, data, options, list(range(n)), settings, seed, progress)
+
+
+def _chains(build: Callable[[Any, Any], Density], data: Any, options: Any, chains: list[int],
+            settings: NUTSSettings, seed: int, progress: bool) -> list[dict[str, Any]]:
+    """The given chains of ``build(data, options)`` through one numpyro MCMC (sequential)."""
+    jax = jax_cpu()  # before the model is built: its arrays must be made in double precision
     import jax.numpy as jnp
     from numpyro.infer import MCMC, NUTS
 
     density = build(data, options)
     kernel = NUTS(potential_fn=density.potential, max_tree_depth=settings.max_tree_depth,
                   target_accept_prob=settings.target_accept, dense_mass=settings.dense_mass)
+    n = len(chains)
     mc = MCMC(kernel, num_warmup=settings.warmup, num_samples=settings.draws, num_chains=n,
               progress_bar=progress, chain_method="sequential")
-    starts = [density.init(start_rng(seed, c)) for c in range(n)]
-    init = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *starts)
-    keys = jnp.stack([jax.random.PRNGKey(chain_seed(seed, c)) for c in range(n)])
-    mc.run(keys, init_params=init, extra_fields=STAT_FIELDS)
+    starts = [jax.tree_util.tree_map(jnp.asarray, density.init(start_rng(seed, c)))
+              for c in chains]
+    keys = [jax.random.PRNGKey(chain_seed(seed, c)) for c in chains]
+    if n == 1:  # numpyro takes one chain's key and start unbatched
+        mc.run(keys[0], init_params=starts[0], extra_fields=STAT_FIELDS)
+    else:
+        mc.run(jnp.stack(keys), init_params=jax.tree_util.tree_map(
+            lambda *xs: jnp.stack(xs), *starts), extra_fields=STAT_FIELDS)
     samples = mc.get_samples(group_by_chain=True)
     fields = mc.get_extra_fields(group_by_chain=True)
-    return [{"values": density.derive(jax.tree_util.tree_map(lambda v, c=c: v[c], samples)),
-             "stats": {k: np.asarray(v[c]) for k, v in fields.items()},
-             "scale_names": tuple(density.scale_names)} for c in range(n)]
+    return [{"values": density.derive(jax.tree_util.tree_map(lambda v, i=i: v[i], samples)),
+             "stats": {k: np.asarray(v[i]) for k, v in fields.items()},
+             "scale_names": tuple(density.scale_names)} for i in range(n)]
 
 
 def sample(build: Callable[[Any, Any], Density], data: Any, options: Any,
@@ -220,7 +212,7 @@ def sample(build: Callable[[Any, Any], Density], data: Any, options: Any,
         results = [r for _, r in map_blocks(job, settings.chains, workers=workers,
                                             scheduler=scheduler, progress=progress,
                                             desc="mcmc chains")]
-    # every chain compiled its own density's closures, which no later call can reuse; JAX
+    # every fit compiles its own density's closures, which no later call can reuse; JAX
     # keeps them cached, and over the many fits of an evaluation (learning curve, unseen
     # cells) that grows by gigabytes.  No chain is running here.  (Chains that ran on Dask
     # workers compiled nothing in this process: JAX is not imported just to clear it.)
