@@ -125,7 +125,13 @@ def compilation_cache(jax: Any) -> str | None:
     import tempfile
 
     if path:
-        os.makedirs(path, exist_ok=True)
+        try:
+            os.makedirs(path, exist_ok=True)
+        except OSError as exc:
+            from mergeirl.errors import InputError
+
+            raise InputError(f"MERGEIRL_JAX_CACHE={path}: cannot create the folder ({exc})"
+                             ) from None
     else:
         path = tempfile.mkdtemp(prefix="mergeirl-jax-")
         atexit.register(shutil.rmtree, path, ignore_errors=True)
