@@ -30,6 +30,7 @@ import numpy as np
 from mergeirl import generalise as gen
 from mergeirl.evaluate import evaluate
 from mergeirl.extract import extract_run
+from mergeirl.inference.options import StructuredOptions
 from mergeirl.runfolder import load_mdp, load_trajectories
 from mergeirl.simulate import simulate_to_dir
 from mergeirl.tasks import heldout_split
@@ -52,6 +53,8 @@ def one(truth: str, seed: int, args: argparse.Namespace, work: Path) -> dict[str
     truth_arrays = {"bounds": np.asarray(tj["bounds"]), "policies": np.asarray(tj["policies"])}
     nuts = {"chains": args.chains, "warmup": args.warmup, "draws": args.draws}
     settings = {name: dict(nuts) for name in ("structured", "smooth_bc", "thesis")}
+    for name in ("structured", "smooth_bc"):  # the ablation keeps the model's own prior
+        settings[name]["action_prior"] = args.action_prior
     out = evaluate(traj, mdp, truth_arrays["bounds"], truth=truth_arrays, fraction=0.2,
                    split_seed=seed, method="mcmc", progress=args.progress, fitter=_fitter,
                    compare_models=gen.DEFAULT_MODELS, curve=True, unseen=True, calibrate=True,
@@ -59,7 +62,8 @@ def one(truth: str, seed: int, args: argparse.Namespace, work: Path) -> dict[str
     # the coverage before the fix: the likelihood treats frames as independent
     train, test = heldout_split(traj, 0.2, seed)
     before = gen.fit_models(train, mdp, truth_arrays["bounds"], ["structured"], fitter=_fitter,
-                            settings={"structured": {**nuts, "dispersion": "none"}}, seed=seed)
+                            settings={"structured": {**settings["structured"],
+                                                     "dispersion": "none"}}, seed=seed)
     on = test.loc[(test["y"] >= 0) & (test["y"] < truth_arrays["bounds"][-1, 1])]
     cal_before = gen.calibrate(before, train, on, mdp, seed=seed, loo=False)
     return {"truth": truth, "seed": seed, "seconds": time.perf_counter() - t0,
@@ -160,6 +164,9 @@ def main() -> None:
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--draws", type=int, default=200)
+    ap.add_argument("--action-prior", choices=("exchangeable", "ordered"),
+                    default=StructuredOptions().action_prior,
+                    help="StructuredOptions.action_prior of structured and smooth_bc")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()

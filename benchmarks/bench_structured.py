@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mergeirl.inference.options import StructuredOptions
+
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
 
 
@@ -67,6 +69,7 @@ def fit(N, n_traj, mdp, seed: int, args) -> dict:
     res = structured.fit(N, n_traj, mdp, seed=seed, chains=args.chains, warmup=args.warmup,
                          draws=args.draws, max_tree_depth=args.max_tree_depth,
                          target_accept=args.target_accept, scales=args.scales,
+                         action_prior=args.action_prior,
                          workers=args.workers, progress=False)
     seconds = time.perf_counter() - t0
     d = res.diagnostics
@@ -115,6 +118,9 @@ def main() -> int:
                     help="chains in parallel Dask worker processes (default: in this process)")
     ap.add_argument("--scales", choices=("fixed", "sample"), default="fixed",
                     help="StructuredOptions.scales (sample: every parameter sampled)")
+    ap.add_argument("--action-prior", choices=("exchangeable", "ordered"),
+                    default=StructuredOptions().action_prior,
+                    help="StructuredOptions.action_prior")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--no-thesis", action="store_true", help="skip the thesis NUTS reference")
     args = ap.parse_args()

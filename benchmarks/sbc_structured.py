@@ -38,14 +38,18 @@ import numpy as np
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
 
-DEFAULT_SCALES = (3.0, 3.0, 0.6, 1.4, 0.5, 0.35)
+# round values near the empirical-Bayes scales of the 1,500-vehicle benchmark, per action prior
+DEFAULT_SCALES = {"exchangeable": (3.0, 3.0, 0.6, 1.4, 0.5, 0.35),
+                  "ordered": (2.6, 2.4, 1.2, 0.5, 1.1, 1.7, 0.4, 1.7, 0.4, 1.5, 0.2, 1.3, 0.2,
+                              0.6, 0.6, 0.35)}
 
 
 def say(msg: str) -> None:
     print(f"[sbc_structured {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def setup(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis") -> dict:
+def setup(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis",
+          action_prior: str = "ordered") -> dict:
     """The transition model, the visit counts and the fixed-scale prior's pieces, on the
     ``statespace`` (a preset name or a TOML file of bin edges) of a simulated run."""
     from mergeirl import runfolder as rf
@@ -65,7 +69,7 @@ def setup(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis") 
         traj, mdp = rf.load_trajectories(Path(d) / "run"), rf.load_mdp(Path(d) / "run")
     N, n_traj = task_counts(traj, truth["bounds"], mdp.n_states, mdp.n_actions)
     visits = N.sum(axis=2).astype(np.int64)
-    opt = st.StructuredOptions(scale_values=tuple(scales))
+    opt = st.StructuredOptions(scale_values=tuple(scales), action_prior=action_prior)
     # every visited cell's pattern is fixed by the visits, so the conditional of the
     # unvisited part is the same in every replication: compute it once
     base = st.prepare(np.where(visits[..., None] > 0, 1.0, 0.0) * np.ones(N.shape), n_traj,
@@ -136,8 +140,9 @@ def value_states(S: int) -> tuple[int, int]:
 _CTX: dict = {}
 
 
-def _init(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis") -> None:
-    _CTX.update(setup(vehicles, scales, statespace))
+def _init(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis",
+          action_prior: str = "ordered") -> None:
+    _CTX.update(setup(vehicles, scales, statespace, action_prior))
 
 
 def _work(args: tuple[int, int, int, int]) -> tuple[list[int], list[str]]:
@@ -160,13 +165,20 @@ def main() -> int:
     ap.add_argument("--keep", type=int, default=39, help="thinned draws (ranks 0..keep)")
     ap.add_argument("--bins", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--scales", type=float, nargs=6, default=DEFAULT_SCALES)
+    ap.add_argument("--action-prior", choices=tuple(DEFAULT_SCALES), default="ordered",
+                    help="StructuredOptions.action_prior")
+    ap.add_argument("--scales", type=float, nargs="+", default=None,
+                    help="the fixed scales in structured.scale_names's order (default: "
+                         "DEFAULT_SCALES of the action prior)")
     ap.add_argument("--statespace", default="thesis", metavar="NAME|FILE.toml",
                     help="the grid: thesis (14 x 11) or a TOML file of bin edges, e.g. "
                          "benchmarks/coarse_statespace.toml (7 x 6), where 200 replications "
                          "fit in an hour")
     args = ap.parse_args()
     from scipy import stats
+
+    if args.scales is None:
+        args.scales = DEFAULT_SCALES[args.action_prior]
 
     t0 = time.perf_counter()
     jobs = [(r, args.warmup, args.draws, args.keep) for r in range(args.reps)]
@@ -175,11 +187,12 @@ def main() -> int:
 
         with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"),
                                  initializer=_init,
-                                 initargs=(args.vehicles, tuple(args.scales), args.statespace)
+                                 initargs=(args.vehicles, tuple(args.scales), args.statespace,
+                                           args.action_prior)
                                  ) as ex:
             res = list(ex.map(_work, jobs))
     else:
-        _init(args.vehicles, tuple(args.scales), args.statespace)
+        _init(args.vehicles, tuple(args.scales), args.statespace, args.action_prior)
         res = [_work(j) for j in jobs]
     ranks = np.asarray([r for r, _ in res])
     names = res[0][1]
@@ -191,7 +204,8 @@ def main() -> int:
     pmin = min(v["p_chisquare"] for v in pv.values())
     out = {"command": " ".join(["benchmarks/sbc_structured.py", *sys.argv[1:]]),
            "grid": args.statespace, "vehicles": args.vehicles,
-           "scales_fixed": list(args.scales), "reps": args.reps,
+           "action_prior": args.action_prior, "scales_fixed": list(args.scales),
+           "reps": args.reps,
            "warmup": args.warmup, "draws": args.draws, "keep": args.keep, "bins": bins,
            "p_values": pv, "p_min": pmin, "p_min_bonferroni": min(1.0, pmin * len(pv)),
            "rejected_at_1pct_after_bonferroni": bool(pmin * len(pv) < 0.01),

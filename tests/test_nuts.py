@@ -290,7 +290,11 @@ def test_structured_model_end_to_end_on_a_run_folder(run_dir):
     # scales given (no empirical-Bayes search) and short trajectories: the test's time is
     # the run folder's round trip, not the benchmark's sampling
     infer_run(run_dir, model="structured", chains=2, warmup=60, draws=60, seed=5,
-              max_tree_depth=5, scale_values=(3.0, 3.0, 0.6, 1.4, 0.5, 0.35), progress=False)
+              max_tree_depth=5, progress=False,
+              # the default (ordered) prior of 7 actions: sigma_V, tau_V, six (sigma_eta_d,
+              # tau_eta_d) pairs, sigma_kappa, tau_kappa
+              scale_values=(3.0, 3.0, 1.2, 0.5, 1.1, 1.7, 0.4, 1.7, 0.4, 1.5, 0.2, 1.3, 0.2,
+                            0.6, 0.6, 0.35))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["model"] == "structured" and summary["method"] == "mcmc"
     assert summary["seed"] == 5 and summary["settings"]["model"] == "structured"
@@ -299,9 +303,10 @@ def test_structured_model_end_to_end_on_a_run_folder(run_dir):
                 "scale_ess_min", "divergences", "ebfmi_min", "converged"):
         assert key in d, key
     assert d["monitored_entries"] > 0 and d["monitor_min_visits"] == 1
-    assert summary["scales"]["values"]["tau_eta"] == 1.4 and summary["scales"]["how"] == "given"
-    assert set(summary["scales"]["values"]) == {"sigma_V", "tau_V", "sigma_eta", "tau_eta",
-                                                "sigma_kappa", "tau_kappa"}
+    assert summary["scales"]["values"]["tau_eta_2"] == 1.7 and summary["scales"]["how"] == "given"
+    from mergeirl.inference.structured import scale_names
+
+    assert list(summary["scales"]["values"]) == list(scale_names(6))
     with np.load(run_dir / "posterior.npz") as f:
         assert str(f["model"]) == "structured"
         M, S, A = f["policy_mean"].shape

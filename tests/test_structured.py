@@ -16,6 +16,10 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_platform_name", "cpu")
 
 SCALES = (1.0, 0.5, 0.8, 0.4, 0.6, 0.3)  # sigma_V, tau_V, sigma_eta, tau_eta, sigma_kappa, tau_kappa
+# ordered (3 actions: degrees 1 and 2): sigma_V, tau_V, sigma_eta_1, tau_eta_1, sigma_eta_2,
+# tau_eta_2, sigma_kappa, tau_kappa
+ORDERED_SCALES = (1.0, 0.5, 0.9, 0.45, 0.3, 0.15, 0.6, 0.3)
+PRIORS = ("exchangeable", "ordered")
 
 
 def tiny_mdp(seed: int = 0, gamma: float = 0.9) -> MDP:
@@ -41,9 +45,10 @@ def tiny_counts(mdp: MDP, M: int = 2, seed: int = 1, per_state: int = 30,
     return N
 
 
-def options(**kw) -> st.StructuredOptions:
+def options(prior: str = "exchangeable", **kw) -> st.StructuredOptions:
     kw.setdefault("whiten_dtype", "float64")  # exact identities; float32 has its own test
-    return st.StructuredOptions(scale_values=SCALES, **kw)
+    kw.setdefault("scale_values", SCALES if prior == "exchangeable" else ORDERED_SCALES)
+    return st.StructuredOptions(action_prior=prior, **kw)
 
 
 def density(N: np.ndarray, mdp: MDP, opt: st.StructuredOptions) -> tuple[dict, st.Density]:
@@ -63,17 +68,32 @@ def _grid_precision(n_gap: int, n_relvel: int, ridge: float) -> np.ndarray:
     return np.diag(adj.sum(1)) - adj + ridge * np.eye(g.size)
 
 
-def _h_map(mdp: MDP, M: int, ridge: float) -> np.ndarray:
+def _h_map(mdp: MDP, M: int, ridge: float, prior: str = "exchangeable") -> np.ndarray:
     """The linear map from standard normals (Vbar, V_m, ebar, e_m, kbar, k_m) to all
-    sections' centred logits h_m(s, i), written out from the model's definition."""
+    sections' centred logits h_m(s, i), written out from the model's definition (ordered:
+    component i of eta, the degree-(i+1) polynomial's, has its own pair of scales)."""
     T, gamma = mdp.T, mdp.gamma
     S, A, _ = T.shape
     K = A - 1
-    H = st.helmert(A)
+    if prior == "exchangeable":
+        H = st.helmert(A)
+        sV, tV, se, te, sk, tk = SCALES
+        se, te = np.full(K, se), np.full(K, te)
+    else:  # polynomials in the action centres, orthonormalised by Gram-Schmidt here
+        x = mdp.statespace.action_center(np.arange(A))
+        Vd = np.vander(x, A, increasing=True)
+        H = np.zeros((A, K))
+        basis = [np.ones(A) / np.sqrt(A)]
+        for d in range(1, A):
+            v = Vd[:, d] - sum((Vd[:, d] @ b) * b for b in basis)
+            basis.append(v / np.linalg.norm(v))
+            H[:, d - 1] = basis[-1]
+        sc = ORDERED_SCALES
+        sV, tV, sk, tk = sc[0], sc[1], sc[-2], sc[-1]
+        se, te = np.asarray(sc[2:-2:2]), np.asarray(sc[3:-2:2])
     Lc = np.linalg.cholesky(np.linalg.inv(_grid_precision(mdp.statespace.n_gap,
                                                           mdp.statespace.n_relvel, ridge)))
     P = np.eye(S) - 1.0 / S
-    sV, tV, se, te, sk, tk = SCALES
     n_in = (1 + M) * S + (1 + M) * S * K + (1 + M) * K
     cols = []
     for j in range(n_in):
@@ -88,7 +108,7 @@ def _h_map(mdp: MDP, M: int, ridge: float) -> np.ndarray:
         h = []
         for m in range(M):
             V = P @ (sV * Lc @ Vb + tV * Lc @ Vm[m])
-            e = se * Lc @ eb + te * Lc @ em[m]
+            e = (Lc @ eb) * se + (Lc @ em[m]) * te
             k = sk * kb + tk * km[m]
             TV = np.einsum("sat,t->sa", T, V)
             h.append(k[None] + e + gamma * TV @ H)
@@ -97,8 +117,8 @@ def _h_map(mdp: MDP, M: int, ridge: float) -> np.ndarray:
 
 
 def _numpy_log_density(h_vis: np.ndarray, Sig: np.ndarray, N: np.ndarray, data) -> float:
-    """log-likelihood + log N(h_vis; 0, Sig) in plain numpy."""
-    H = st.helmert(N.shape[2])
+    """log-likelihood + log N(h_vis; 0, Sig) in plain numpy (h in the model's action basis)."""
+    H = data["H"]
     logits = h_vis.reshape(-1, H.shape[1]) @ H.T
     logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
     ll = float((N[data["vis_m"], data["vis_s"]] * logp).sum())
@@ -113,12 +133,40 @@ def test_helmert_basis_is_orthonormal_and_centred():
         np.testing.assert_allclose(H.sum(0), 0.0, atol=1e-12)
 
 
-def test_potential_is_minus_log_posterior_up_to_a_constant():
+def test_ordered_basis_is_orthonormal_polynomials_of_the_accelerations():
+    ss = StateSpace(gap_edges=np.array([10.0]), relvel_edges=np.array([0.0]),
+                    accel_edges=np.array([-9.0, -4.8, -0.6, 0.6, 4.8, 9.0]))
+    x = ss.action_center(np.arange(7))
+    H = st.action_basis(x, ordered=True)
+    np.testing.assert_allclose(H.T @ H, np.eye(6), atol=1e-12)
+    np.testing.assert_allclose(H.sum(0), 0.0, atol=1e-12)
+    for d in range(1, 7):  # column d-1 is a polynomial of degree exactly d, rising
+        c = np.polynomial.polynomial.polyfit(x, H[:, d - 1], d)
+        np.testing.assert_allclose(np.polynomial.polynomial.polyval(x, c), H[:, d - 1],
+                                   atol=1e-10)
+        assert c[d] > 0
+        if d > 1:
+            low = np.polynomial.polynomial.polyfit(x, H[:, d - 1], d - 1)
+            assert np.abs(np.polynomial.polynomial.polyval(x, low) - H[:, d - 1]).max() > 1e-3
+    np.testing.assert_array_equal(st.action_basis(x, ordered=False), st.helmert(7))
+    with pytest.raises(InputError, match="distinct"):
+        st.action_basis(np.array([0.0, 0.0, 1.0]), ordered=True)
+    assert st.scale_names(1) == st.SCALE_NAMES
+    assert st.scale_names(2) == ("sigma_V", "tau_V", "sigma_eta_1", "tau_eta_1", "sigma_eta_2",
+                                 "tau_eta_2", "sigma_kappa", "tau_kappa")
+
+
+def test_the_default_prior_is_ordered():
+    assert st.StructuredOptions().action_prior == "ordered"
+
+
+@pytest.mark.parametrize("prior", PRIORS)
+def test_potential_is_minus_log_posterior_up_to_a_constant(prior):
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
-    opt = options()
+    opt = options(prior)
     data, dens = density(N, mdp, opt)
-    A_map = _h_map(mdp, 2, opt.ridge)
+    A_map = _h_map(mdp, 2, opt.ridge, prior)
     Sig = (A_map @ A_map.T)[np.ix_(data["vis"], data["vis"])]
     rng = np.random.default_rng(5)
     vals = []
@@ -153,11 +201,12 @@ def test_tempering_scales_the_likelihood():
     np.testing.assert_allclose(d1["M_white"], d2["M_white"], atol=1e-8)
 
 
-@pytest.mark.parametrize("scales", ["fixed", "sample"])
-def test_gradient_matches_finite_differences(scales):
+@pytest.mark.parametrize("scales, prior", [("fixed", "exchangeable"), ("sample", "exchangeable"),
+                                           ("fixed", "ordered")])
+def test_gradient_matches_finite_differences(scales, prior):
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
-    opt = options(scales=scales)
+    opt = options(prior, scales=scales)
     data, dens = density(N, mdp, opt)
     p0 = dens.init(np.random.default_rng(2))
     keys = sorted(p0)
@@ -186,12 +235,14 @@ def _draws(dens, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
     return {k: np.stack([s[k] for s in starts]) for k in starts[0]}
 
 
-@pytest.mark.parametrize("soft, scales", [(True, "fixed"), (False, "fixed"), (True, "sample"),
-                                          (False, "sample")])
-def test_forward_solve_of_derived_reward_gives_back_values_and_policy(soft, scales):
+@pytest.mark.parametrize("soft, scales, prior", [
+    (True, "fixed", "exchangeable"), (False, "fixed", "exchangeable"),
+    (True, "sample", "exchangeable"), (False, "sample", "exchangeable"),
+    (True, "fixed", "ordered"), (False, "fixed", "ordered")])
+def test_forward_solve_of_derived_reward_gives_back_values_and_policy(soft, scales, prior):
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
-    opt = options(soft=soft, scales=scales)
+    opt = options(prior, soft=soft, scales=scales)
     data, dens = density(N, mdp, opt)
     draws = _draws(dens, np.random.default_rng(7), 3)
     out = dens.derive(draws)
@@ -234,6 +285,11 @@ def test_derive_is_deterministic_in_the_draws():
     np.testing.assert_array_equal(a["reward"], b["reward"])
     assert dens.scale_names == ()
     np.testing.assert_allclose(a["tau_eta"], SCALES[3])
+    # ordered: one pair per degree, named so in the draws
+    data, dens = density(N, mdp, options("ordered"))
+    a = dens.derive({"z": z})
+    np.testing.assert_allclose(a["tau_eta_2"], ORDERED_SCALES[5])
+    assert "tau_eta" not in a
 
 
 @pytest.mark.parametrize("bad, match", [
@@ -254,7 +310,11 @@ def test_prepare_rejects_bad_input_with_one_line(bad, match):
 
 @pytest.mark.parametrize("bad, match", [
     (dict(scales="bogus"), "scales: must be one of fixed, sample"),
-    (dict(scale_values=(1.0, 2.0)), "scale_values: must be 6 positive numbers"),
+    (dict(scale_values=(1.0, 2.0), action_prior="exchangeable"),
+     "scale_values: must be 6 positive numbers"),
+    (dict(scale_values=(1.0,) * 7), r"scale_values: must be 2 \(A \+ 1\) positive numbers"),
+    (dict(action_prior="smooth"), "action_prior: must be one of exchangeable, ordered"),
+    (dict(action_prior="ordered", scales="sample"), "action_prior: \"ordered\" needs scales"),
     (dict(temper=0.0), "temper: must be greater than 0"),
     (dict(whiten_dtype="float16"), "whiten_dtype: must be one of"),
 ])
@@ -295,17 +355,18 @@ def _prior_draw(data, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]
     return y[:M * S].reshape(M, S), y[M * S:].reshape(M, S, A - 1)
 
 
-def test_nuts_recovers_a_known_policy():
+@pytest.mark.parametrize("prior", PRIORS)
+def test_nuts_recovers_a_known_policy(prior):
     mdp = tiny_mdp()
     rng = np.random.default_rng(11)
-    data0 = st.prepare(tiny_counts(mdp), np.ones(2), mdp, options())
+    data0 = st.prepare(tiny_counts(mdp), np.ones(2), mdp, options(prior))
     V, h = _prior_draw(data0, rng)
     _, pol, _ = st.policy_and_reward(V[None], h[None], data0, True)
     pol = pol[0]
     N = np.stack([[rng.multinomial(3000, pol[m, s]) for s in range(9)] for m in range(2)])
     N = N.astype(np.float64)
     N[0, 4] = 0.0
-    opt = options()
+    opt = options(prior)
     data, dens = density(N, mdp, opt)
     out = dens.derive({"z": _nuts(dens, 0, 200, 300)})
     pm = out["policy"].mean(0)
@@ -321,7 +382,10 @@ def test_nuts_recovers_a_known_policy():
 def test_simulation_based_calibration_on_a_tiny_mdp():
     """SBC (Talts et al. 2018): prior draw -> data -> fit; ranks of the truth among thinned
     posterior draws are uniform for the log-likelihood, values and policy entries (visited
-    and unvisited cells), chi-square over 5 bins, Bonferroni over the quantities tested."""
+    and unvisited cells), chi-square over 5 bins, Bonferroni over the quantities tested.
+    The default (ordered) prior; the exchangeable one shares every step but the basis and
+    the scale patterns, which test_potential_is_minus_log_posterior_up_to_a_constant checks
+    for both."""
     from scipy import stats
 
     mdp = tiny_mdp(seed=3)
@@ -329,7 +393,7 @@ def test_simulation_based_calibration_on_a_tiny_mdp():
     visits = np.full((2, 9), 25)
     visits[0, 4] = 0
     visits[1, :3] = 2
-    opt = options()
+    opt = options("ordered")
     base = st.prepare(np.ones((2, 9, 3)), np.ones(2), mdp, opt)
     reps, L = 40, 19
     ranks = []
@@ -353,3 +417,28 @@ def test_simulation_based_calibration_on_a_tiny_mdp():
     p = [stats.chisquare(np.bincount(ranks[:, j] * 5 // (L + 1), minlength=5)).pvalue
          for j in range(ranks.shape[1])]
     assert min(p) > 0.001 / len(p), p
+
+
+@pytest.mark.parametrize("degree", [1, 2])
+def test_empirical_bayes_keeps_the_degree_the_data_need_and_shrinks_the_other(degree):
+    """Logits ``beta_m(s) x_a^degree`` (x: the action's acceleration, beta_m smooth over the
+    grid, the sections differing by a field of mean zero, which the per-action costs cannot
+    absorb): the ordered prior's scales for that degree stay large, the other's shrink."""
+    mdp = tiny_mdp()
+    rng = np.random.default_rng(degree)
+    x = mdp.statespace.action_center(np.arange(3)) / 6.1
+    g, v = np.divmod(np.arange(9), 3)
+    beta = 1.8 + 0.9 * g - 0.6 * v
+    N = np.stack([[rng.multinomial(400, np.exp(b * x**degree) / np.exp(b * x**degree).sum())
+                   for b in beta + 0.9 * m * (g - 1)] for m in range(2)]).astype(np.float64)
+    data = st.prepare(N, np.ones(2), mdp, st.StructuredOptions())
+    sc = dict(zip(st.scale_names(2), data["scales"], strict=True))
+    kept, other = (1, 2) if degree == 1 else (2, 1)
+    assert sc[f"sigma_eta_{kept}"] > 4 * sc[f"sigma_eta_{other}"], sc
+    assert sc[f"tau_eta_{kept}"] > 2 * sc[f"tau_eta_{other}"], sc
+
+
+def test_prepare_refuses_scale_values_that_do_not_match_the_actions():
+    mdp = tiny_mdp()
+    with pytest.raises(InputError, match=r"scale_values: 6 numbers, this model has 8 scales"):
+        st.prepare(tiny_counts(mdp), np.ones(2), mdp, options("ordered", scale_values=SCALES))

@@ -213,7 +213,7 @@ def _compare_structured(traj: Any, mdp: MDP, bounds: np.ndarray, opts: InferOpti
     t0 = time.perf_counter()
     so = opts.structured
     if scales is not None and so.scale_values is None:
-        values = [float(scales[k]) for k in structured.SCALE_NAMES]
+        values = [float(v) for v in scales.values()]  # in structured.scale_names's order
         # a scale of 0 (values off) stays off: prepare drops its patterns
         so = dataclasses.replace(so, scale_values=tuple(max(v, 1e-6) for v in values))
 

@@ -123,6 +123,7 @@ class MCMCOptions(ThesisPrior, NUTSOptions):
 SCALE_MODES = ("fixed", "sample")
 DISPERSIONS = ("estimate", "none")
 WHITEN_DTYPES = ("float64", "float32")
+ACTION_PRIORS = ("exchangeable", "ordered")
 
 
 @dataclass(frozen=True)
@@ -173,9 +174,16 @@ class StructuredOptions(NUTSOptions):
     whiten_dtype: str = option("float32", choices=WHITEN_DTYPES, cli=False,
                                help="structured: precision of the stored whitening matrix "
                                     "(float32: 2.4x faster, exact for the density it computes)")
+    action_prior: str = option("ordered", choices=ACTION_PRIORS, cli=False,
+                               help="structured: the action preferences' prior across actions: "
+                                    "one scale pair for every direction (exchangeable), or "
+                                    "one per degree of the orthonormal polynomials in the "
+                                    "actions' accelerations (ordered: smooth in the "
+                                    "acceleration where the data say so)")
     scale_values: tuple[float, ...] | None = option(None, cli=False,
-                                                    help="structured: the six scales by hand "
-                                                         "instead of empirical Bayes")
+                                                    help="structured: the scales by hand "
+                                                         "instead of empirical Bayes (six; "
+                                                         "ordered: 2 (A + 1))")
 
     @property
     def power(self) -> float:
@@ -186,10 +194,16 @@ class StructuredOptions(NUTSOptions):
         if not self.values and self.scales == "sample":
             raise OptionError("values", "false needs scales = \"fixed\" (smooth_bc samples "
                                         "only the visited logits)")
+        if self.action_prior == "ordered" and self.scales == "sample":
+            raise OptionError("action_prior", "\"ordered\" needs scales = \"fixed\"")
         if self.scale_values is not None:
             vals = tuple(float(v) for v in self.scale_values)
-            if len(vals) != 6 or not all(v > 0 for v in vals):
-                raise OptionError("scale_values", f"must be 6 positive numbers, got {vals}")
+            # the count depends on the number of actions: prepare checks it against the MDP
+            if (self.action_prior == "exchangeable" and len(vals) != 6) or len(vals) < 6 \
+                    or len(vals) % 2 or not all(v > 0 for v in vals):
+                want = ("6 positive numbers" if self.action_prior == "exchangeable"
+                        else "2 (A + 1) positive numbers")
+                raise OptionError("scale_values", f"must be {want}, got {vals}")
             object.__setattr__(self, "scale_values", vals)
 
 

@@ -6,13 +6,14 @@ reinforcement learning", for sampling in value space instead of reward space)
 * ``V_m`` -- one value per state, mean zero over states;
 * ``kappa_m(a)`` -- a per-action cost, centred over actions;
 * ``eta_m(s, a)`` -- state-dependent action preferences, centred over actions in every
-  state, one smooth field over the (gap, relvel) grid per action;
+  state, one smooth field over the (gap, relvel) grid per component (polynomial degree in
+  the acceleration, by default);
 * logits ``l_m(s, a) = kappa_m(a) + eta_m(s, a) + gamma sum_s' T(s'|s, a) V_m(s')``,
   policy ``pi_m = softmax_a l_m``, log-likelihood ``temper * sum N_m log pi_m``.
 
 Gauges.  Softmax ignores a per-state constant, so (i) the action-mean of ``eta_m(s, .)``
 and of ``kappa_m`` are not identified by the likelihood: both are centred over actions,
-written in an orthonormal basis ``H`` (A x (A-1), columns orthogonal to 1, a Helmert basis)
+written in an orthonormal basis ``H`` (A x (A-1), columns orthogonal to 1; :func:`action_basis`)
 as ``eta_m(s, .) = H e_m(s)``, ``kappa_m = H k_m``; (ii) a constant added to ``V_m`` shifts
 every logit of a state equally (rows of T sum to 1): ``V_m`` is projected to mean zero.
 What the data identify is the policy, i.e. the centred logits
@@ -20,13 +21,20 @@ What the data identify is the policy, i.e. the centred logits
 ``V_m`` itself (the reward-shaping direction: ``V -> V + phi`` with ``eta -> eta - gamma
 T phi`` leaves every logit unchanged) is pinned only by the prior.
 
-Prior.  Each field (``V`` and each Helmert component of ``eta``) is a Gaussian Markov
-random field over the n_gap x n_relvel grid with precision ``R + ridge I`` (R: the
+Prior.  Each field (``V`` and each component of ``eta`` in the basis H) is a Gaussian
+Markov random field over the n_gap x n_relvel grid with precision ``R + ridge I`` (R: the
 first-order random walk over 4-neighbour cells, Rue & Held 2005 Sec. 3.3.2; the ridge
 makes it proper).  Sections share strength by ``X_m = Xbar + tau_X Z_m``, ``Xbar =
 sigma_X Zbar`` (Zbar, Z_m standard GMRF draws), i.e. ``Cov(X_m, X_m') = (sigma_X^2 +
 tau_X^2 [m = m']) (R + ridge I)^-1``; likewise ``k_m = kbar + tau_kappa z_m``, ``kbar =
 sigma_kappa zbar`` with iid normal components.  Scales are half-normal(``scale_prior``).
+The action basis (:func:`action_basis`): with ``action_prior="ordered"`` (the default) H
+holds the orthogonal polynomials of degree d = 1..A-1 in the actions' accelerations and
+component d of ``eta`` has its own pair (``sigma_eta_d``, ``tau_eta_d``); empirical Bayes
+shrinks the degrees the data do not need, so a preference smooth in the acceleration is
+learnt from few frames (a per-degree variance is the discrete analogue of a smoothness
+prior across actions).  ``"exchangeable"``: Helmert's basis with one pair for every
+component (the prior is then the same in any orthonormal basis).
 
 The reward is derived exactly per draw, ``r_m = u_m(s) + kappa_m(a) + eta_m(s, a)`` with
 ``u_m = V_m - logsumexp_a l_m`` (``soft=True``, MaxEnt, the default) or ``V_m - max_a
@@ -47,7 +55,7 @@ coordinates the posterior is thin and tilted, so a diagonal mass matrix cannot f
    depends only on ``h_vis`` (the centred logits of the visited cells).  So the
    posterior factorises exactly as ``p(h_vis | N) p(rest | h_vis)``, where ``p(h_vis |
    N) ~ exp(temper loglik(h_vis)) N(h_vis; 0, Sigma_h)`` with ``Sigma_h`` the prior's
-   marginal covariance of ``h_vis`` (linear in the six variances), and ``rest = (V_m,
+   marginal covariance of ``h_vis`` (linear in the variances), and ``rest = (V_m,
    h_m at unvisited cells)`` given ``h_vis`` is Gaussian with a covariance that does not
    depend on ``h_vis``.  NUTS samples ``h_vis`` (1,662 numbers on the benchmark);
    :func:`build`'s ``derive`` draws the rest exactly from its Gaussian conditional, once
@@ -100,8 +108,8 @@ from mergeirl.inference.nuts import Density
 from mergeirl.inference.options import SCALE_MODES, StructuredOptions
 from mergeirl.mdp import MDP
 
-__all__ = ["SCALE_MODES", "SCALE_NAMES", "Density", "StructuredOptions", "build", "fit",
-           "prepare"]
+__all__ = ["SCALE_MODES", "SCALE_NAMES", "Density", "StructuredOptions", "action_basis", "build",
+           "fit", "prepare", "scale_names"]
 
 SCALE_NAMES = ("sigma_V", "tau_V", "sigma_eta", "tau_eta", "sigma_kappa", "tau_kappa")
 EB_FTOL = 0.05  # nats of the Laplace log marginal: smaller gains do not move the policy
@@ -141,19 +149,54 @@ def helmert(n: int) -> np.ndarray:
     return H
 
 
+def action_basis(centres: np.ndarray, ordered: bool) -> np.ndarray:
+    """Orthonormal basis (A x (A-1)) of the action-centred vectors.
+
+    ``ordered=False``: Helmert's (:func:`helmert`); with iid components the prior is the
+    same in any orthonormal basis (exchangeable actions).  ``ordered=True``: the discrete
+    orthogonal polynomials of degrees 1..A-1 in the actions' accelerations ``centres``
+    (Gram polynomials; Forsythe 1957), column d-1 of degree d with a positive leading
+    coefficient, so that each degree can have its own scale: a driver's preference over
+    accelerations is smooth when the low degrees carry it.
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    A = c.size
+    if not ordered:
+        return helmert(A)
+    if A < 2 or np.unique(c).size != A:
+        raise InputError(f"structured model: the action prior \"ordered\" needs {A} distinct "
+                         f"action accelerations, got {c.tolist()}")
+    x = (c - c.mean()) / c.std()
+    Q, Rq = np.linalg.qr(np.vander(x, A, increasing=True))
+    Q = Q * np.sign(np.diag(Rq))  # leading coefficient of every degree positive
+    return Q[:, 1:]
+
+
+def scale_names(n_eta: int = 1) -> tuple[str, ...]:
+    """The scales' names: :data:`SCALE_NAMES` for one action-preference pair, else
+    ``sigma_eta_d``, ``tau_eta_d`` for each polynomial degree d = 1..n_eta."""
+    if n_eta == 1:
+        return SCALE_NAMES
+    eta = tuple(f"{w}_eta_{d}" for d in range(1, n_eta + 1) for w in ("sigma", "tau"))
+    return ("sigma_V", "tau_V", *eta, "sigma_kappa", "tau_kappa")
+
+
 def pooling(sigma: float, tau: float, M: int) -> np.ndarray:
     """Between-section covariance of ``X_m = sigma Zbar + tau Z_m``: sigma^2 11^T + tau^2 I."""
     return sigma**2 * np.ones((M, M)) + tau**2 * np.eye(M)
 
 
-def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: float
+def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: float,
+                centres: np.ndarray | None = None, ordered: bool = False
                 ) -> dict[str, np.ndarray]:
     """Unit-scale prior covariances of (V, h) within one section pair.
 
-    With ``Sigma = (R + ridge I)^-1``, ``Sigma_V = P Sigma P`` (P centres over states) and
-    ``G[(s, i), s'] = sum_a H[a, i] T[s, a, s']`` (so ``H^T (T V)(s) = (G V)(s, .)``):
-    ``KV = Sigma_V``, ``KhV = gamma G Sigma_V``, ``KhhV = gamma^2 G Sigma_V G^T`` (V's share
-    of Cov(h)), ``Keta = Sigma (x) I`` and ``Kk = 11^T (x) I`` (eta's and kappa's shares).
+    With ``Sigma = (R + ridge I)^-1``, ``Sigma_V = P Sigma P`` (P centres over states), H
+    the action basis (:func:`action_basis`) and ``G[(s, i), s'] = sum_a H[a, i] T[s, a,
+    s']`` (so ``H^T (T V)(s) = (G V)(s, .)``): ``KV = Sigma_V``, ``KhV = gamma G Sigma_V``,
+    ``KhhV = gamma^2 G Sigma_V G^T`` (V's share of Cov(h)), ``Keta`` (n_eta, SK, SK): eta's
+    shares, ``Sigma (x) I`` (exchangeable, one) or ``Sigma (x) e_d e_d^T`` per degree d
+    (ordered), and ``Kk = 11^T (x) I`` (kappa's share).
     """
     S, A, _ = T.shape
     K = A - 1
@@ -161,22 +204,30 @@ def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: f
     Sig = 0.5 * (Sig + Sig.T)
     P = np.eye(S) - 1.0 / S
     SigV = P @ Sig @ P
-    H = helmert(A)
+    H = action_basis(np.arange(A, dtype=np.float64) if centres is None else centres, ordered)
     G = np.einsum("ai,sat->sit", H, T).reshape(S * K, S)
     KhV = gamma * G @ SigV
+    eye = np.eye(K)
+    Keta = (np.stack([np.kron(Sig, np.outer(eye[d], eye[d])) for d in range(K)]) if ordered
+            else np.kron(Sig, eye)[None])
     return {"KV": SigV, "KhV": KhV, "KhhV": gamma * KhV @ G.T,
-            "Keta": np.kron(Sig, np.eye(K)), "Kk": np.kron(np.ones((S, S)), np.eye(K)),
-            "H": H}
+            "Keta": Keta, "Kk": np.kron(np.ones((S, S)), np.eye(K)), "H": H}
 
 
 def joint_covariance(blocks: dict[str, np.ndarray], var: np.ndarray, M: int) -> np.ndarray:
     """Prior covariance of ``y = (V_1..V_M, h_1..h_M)`` (h_m flattened state-major) for the
-    variances ``var`` = squares of the scales in the order of :data:`SCALE_NAMES`."""
+    variances ``var`` = squares of the scales in the order of :func:`scale_names`."""
     s = np.sqrt(np.asarray(var, dtype=np.float64))
-    CV, Ce, Ck = (pooling(s[0], s[1], M), pooling(s[2], s[3], M), pooling(s[4], s[5], M))
+    Keta = blocks["Keta"]
+    if s.size != 2 * (Keta.shape[0] + 2):
+        raise ValueError(f"joint_covariance: {s.size} variances for {Keta.shape[0]} "
+                         f"action-preference blocks (want {2 * (Keta.shape[0] + 2)})")
+    CV, Ck = pooling(s[0], s[1], M), pooling(s[-2], s[-1], M)
     VV = np.kron(CV, blocks["KV"])
     hV = np.kron(CV, blocks["KhV"])
-    hh = np.kron(CV, blocks["KhhV"]) + np.kron(Ce, blocks["Keta"]) + np.kron(Ck, blocks["Kk"])
+    hh = np.kron(CV, blocks["KhhV"]) + np.kron(Ck, blocks["Kk"])
+    for d in range(Keta.shape[0]):
+        hh += np.kron(pooling(s[2 + 2 * d], s[3 + 2 * d], M), Keta[d])
     return np.block([[VV, hV.T], [hV, hh]])
 
 
@@ -424,16 +475,23 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
     ss = mdp.statespace
     if options.scales == "sample":
         return _prepare_sampled(N, n_traj, mdp, options)
-    blocks = base_blocks(T, float(mdp.gamma), ss.n_gap, ss.n_relvel, options.ridge)
+    ordered = options.action_prior == "ordered"
+    blocks = base_blocks(T, float(mdp.gamma), ss.n_gap, ss.n_relvel, options.ridge,
+                         np.asarray(ss.action_center(np.arange(A)), dtype=np.float64)
+                         if ordered else None, ordered)
+    names = scale_names(blocks["Keta"].shape[0])
+    if options.scale_values is not None and len(options.scale_values) != len(names):
+        _fail(f"scale_values: {len(options.scale_values)} numbers, this model has "
+              f"{len(names)} scales ({', '.join(names)})")
     vis_m, vis_s = np.nonzero(N.sum(axis=2) > 0)
     n = N[vis_m, vis_s]
-    # indices of the visited cells' h in y's h part, and the six variance patterns over them
+    # indices of the visited cells' h in y's h part, and the variance patterns over them (two per scale pair)
     si = (vis_s[:, None] * K + np.arange(K)).ravel()
     mi = np.repeat(vis_m, K)
     same = (mi[:, None] == mi[None, :]).astype(np.float64)
     parts: list[np.ndarray] = []
-    for key in ("KhhV", "Keta", "Kk"):
-        X = blocks[key][np.ix_(si, si)]
+    for X in (blocks["KhhV"], *blocks["Keta"], blocks["Kk"]):
+        X = X[np.ix_(si, si)]
         parts += [X, X * same]
     B = np.stack(parts)
     del parts
@@ -651,7 +709,7 @@ def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
         loglik_obs = np.einsum("msa,dmsa->dm", data["N"], logpol)
         out = {"policy": policy, "reward": reward, "value": V, "loglik": loglik_obs.sum(1),
                "loglik_section": loglik_obs}
-        for name, val in zip(SCALE_NAMES, data["scales"], strict=True):
+        for name, val in zip(scale_names(data["Keta"].shape[0]), data["scales"], strict=True):
             out[name] = np.full(D, float(val))
         return out
 
@@ -694,12 +752,13 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions 
                                  workers=workers, scheduler=scheduler, progress=progress)
     scales = np.asarray(data["scales"], dtype=np.float64)
     sd = np.asarray(data.get("scales_sd", np.full(scales.size, np.nan)), dtype=np.float64)
+    names = scale_names(data["Keta"].shape[0]) if "Keta" in data else SCALE_NAMES
     extra = {"scales": {
         "how": "empirical Bayes (fixed)" if opts.scales == "fixed" and opts.scale_values is None
         else "given" if opts.scales == "fixed" else "sampled (start)",
-        "values": dict(zip(SCALE_NAMES, scales.tolist(), strict=True)),
+        "values": dict(zip(names, scales.tolist(), strict=True)),
         "log_sd": {k: (float(v) if np.isfinite(v) else None)
-                   for k, v in zip(SCALE_NAMES, sd.tolist(), strict=True)}}}
+                   for k, v in zip(names, sd.tolist(), strict=True)}}}
     settings = {"model": "structured", "seed": int(seed), **opts.to_dict()}
     return sampler_result("structured", draws, np.asarray(N, dtype=np.float64),
                           settings=settings, extra=extra)

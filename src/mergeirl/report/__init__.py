@@ -488,4 +488,6 @@ def _scales(summary: dict[str, Any]) -> str:
             + H.table(["scale", "value", "how", "sd of log-scale / R-hat"], rows)
             + H.note("tau near zero: one policy for the whole road (the thesis's hypothesis "
                      "in one number); a large sigma_eta against sigma_V: the choices are "
-                     "explained without looking ahead."))
+                     "explained without looking ahead; sigma_eta_d, tau_eta_d (the ordered "
+                     "action prior): the action preferences' polynomial of degree d in the "
+                     "acceleration, small where the preference is smooth."))
