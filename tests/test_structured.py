@@ -440,5 +440,8 @@ def test_empirical_bayes_keeps_the_degree_the_data_need_and_shrinks_the_other(de
 
 def test_prepare_refuses_scale_values_that_do_not_match_the_actions():
     mdp = tiny_mdp()
-    with pytest.raises(InputError, match=r"scale_values: 6 numbers, this model has 8 scales"):
+    with pytest.raises(InputError, match=r"scale_values: 6 numbers, this model has 8 scales "
+                                         r"\(sigma_V, .*tau_kappa; action_prior = "
+                                         r"\"exchangeable\" has 6\)") as e:
         st.prepare(tiny_counts(mdp), np.ones(2), mdp, options("ordered", scale_values=SCALES))
+    assert "\n" not in str(e.value)

@@ -481,8 +481,10 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
                          if ordered else None, ordered)
     names = scale_names(blocks["Keta"].shape[0])
     if options.scale_values is not None and len(options.scale_values) != len(names):
+        # only the ordered prior's count depends on A (the options record checked the six)
         _fail(f"scale_values: {len(options.scale_values)} numbers, this model has "
-              f"{len(names)} scales ({', '.join(names)})")
+              f"{len(names)} scales ({', '.join(names)}; action_prior = \"exchangeable\" "
+              "has 6)")
     vis_m, vis_s = np.nonzero(N.sum(axis=2) > 0)
     n = N[vis_m, vis_s]
     # indices of the visited cells' h in y's h part, and the variance patterns over them (two per scale pair)
