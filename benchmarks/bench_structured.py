@@ -69,7 +69,9 @@ def fit(N, n_traj, mdp, seed: int, args) -> dict:
     res = structured.fit(N, n_traj, mdp, seed=seed, chains=args.chains, warmup=args.warmup,
                          draws=args.draws, max_tree_depth=args.max_tree_depth,
                          target_accept=args.target_accept, scales=args.scales,
-                         action_prior=args.action_prior,
+                         action_prior=args.action_prior or (
+                             "exchangeable" if args.scales == "sample"
+                             else StructuredOptions().action_prior),
                          workers=args.workers, progress=False)
     seconds = time.perf_counter() - t0
     d = res.diagnostics
@@ -118,9 +120,9 @@ def main() -> int:
                     help="chains in parallel Dask worker processes (default: in this process)")
     ap.add_argument("--scales", choices=("fixed", "sample"), default="fixed",
                     help="StructuredOptions.scales (sample: every parameter sampled)")
-    ap.add_argument("--action-prior", choices=("exchangeable", "ordered"),
-                    default=StructuredOptions().action_prior,
-                    help="StructuredOptions.action_prior")
+    ap.add_argument("--action-prior", choices=("exchangeable", "ordered"), default=None,
+                    help="StructuredOptions.action_prior (default: the model's; exchangeable "
+                         "with --scales sample, which samples only that prior)")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--no-thesis", action="store_true", help="skip the thesis NUTS reference")
     args = ap.parse_args()

@@ -445,3 +445,17 @@ def test_prepare_refuses_scale_values_that_do_not_match_the_actions():
                                          r"\"exchangeable\" has 6\)") as e:
         st.prepare(tiny_counts(mdp), np.ones(2), mdp, options("ordered", scale_values=SCALES))
     assert "\n" not in str(e.value)
+
+
+def test_fit_with_every_parameter_sampled_reports_the_scales_posterior_mean():
+    mdp = tiny_mdp()
+    res = st.fit(tiny_counts(mdp), np.ones(2), mdp, scales="sample",
+                 action_prior="exchangeable", chains=2, warmup=30, draws=20, max_tree_depth=4,
+                 progress=False)
+    sc = res.summary()["scales"]
+    assert sc["how"] == "sampled (posterior mean)" and list(sc["values"]) == list(st.SCALE_NAMES)
+    np.testing.assert_allclose(sc["values"]["tau_eta"],
+                               np.mean(res.draws.values["tau_eta"]), rtol=1e-12)
+    assert all(v > 0 for v in sc["values"].values())
+    with pytest.raises(InputError, match="set action_prior = \"exchangeable\""):
+        st.fit(tiny_counts(mdp), np.ones(2), mdp, scales="sample")

@@ -195,7 +195,9 @@ class StructuredOptions(NUTSOptions):
             raise OptionError("values", "false needs scales = \"fixed\" (smooth_bc samples "
                                         "only the visited logits)")
         if self.action_prior == "ordered" and self.scales == "sample":
-            raise OptionError("action_prior", "\"ordered\" needs scales = \"fixed\"")
+            raise OptionError("action_prior", "\"ordered\" needs scales = \"fixed\" (scales = "
+                                              "\"sample\" samples the exchangeable prior: set "
+                                              "action_prior = \"exchangeable\")")
         if self.scale_values is not None:
             vals = tuple(float(v) for v in self.scale_values)
             # the count depends on the number of actions: prepare checks it against the MDP

@@ -752,12 +752,15 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions 
     opts = StructuredOptions.make(overrides, base=options or StructuredOptions())
     data, draws = nuts.run_model(prepare, build, N, n_traj, mdp, opts, seed=seed,
                                  workers=workers, scheduler=scheduler, progress=progress)
-    scales = np.asarray(data["scales"], dtype=np.float64)
-    sd = np.asarray(data.get("scales_sd", np.full(scales.size, np.nan)), dtype=np.float64)
     names = scale_names(data["Keta"].shape[0]) if "Keta" in data else SCALE_NAMES
+    if "scales" in data:
+        scales = np.asarray(data["scales"], dtype=np.float64)
+    else:  # scales="sample": their posterior means (the diagnostics hold their draws' R-hat)
+        scales = np.array([float(np.mean(draws.values[k])) for k in names])
+    sd = np.asarray(data.get("scales_sd", np.full(scales.size, np.nan)), dtype=np.float64)
     extra = {"scales": {
         "how": "empirical Bayes (fixed)" if opts.scales == "fixed" and opts.scale_values is None
-        else "given" if opts.scales == "fixed" else "sampled (start)",
+        else "given" if opts.scales == "fixed" else "sampled (posterior mean)",
         "values": dict(zip(names, scales.tolist(), strict=True)),
         "log_sd": {k: (float(v) if np.isfinite(v) else None)
                    for k, v in zip(names, sd.tolist(), strict=True)}}}
