@@ -194,9 +194,10 @@ def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: f
     With ``Sigma = (R + ridge I)^-1``, ``Sigma_V = P Sigma P`` (P centres over states), H
     the action basis (:func:`action_basis`) and ``G[(s, i), s'] = sum_a H[a, i] T[s, a,
     s']`` (so ``H^T (T V)(s) = (G V)(s, .)``): ``KV = Sigma_V``, ``KhV = gamma G Sigma_V``,
-    ``KhhV = gamma^2 G Sigma_V G^T`` (V's share of Cov(h)), ``Keta`` (n_eta, SK, SK): eta's
-    shares, ``Sigma (x) I`` (exchangeable, one) or ``Sigma (x) e_d e_d^T`` per degree d
-    (ordered), and ``Kk = 11^T (x) I`` (kappa's share).
+    ``KhhV = gamma^2 G Sigma_V G^T`` (V's share of Cov(h)), ``Sig`` and ``Eeta`` (n_eta, K,
+    K), eta's shares being ``Sigma (x) Eeta[j]`` (:func:`eta_block`): ``Eeta = [I]``
+    (exchangeable) or ``[e_d e_d^T for each degree d]`` (ordered), and ``Kk = 11^T (x) I``
+    (kappa's share).
     """
     S, A, _ = T.shape
     K = A - 1
@@ -208,26 +209,37 @@ def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: f
     G = np.einsum("ai,sat->sit", H, T).reshape(S * K, S)
     KhV = gamma * G @ SigV
     eye = np.eye(K)
-    Keta = (np.stack([np.kron(Sig, np.outer(eye[d], eye[d])) for d in range(K)]) if ordered
-            else np.kron(Sig, eye)[None])
-    return {"KV": SigV, "KhV": KhV, "KhhV": gamma * KhV @ G.T,
-            "Keta": Keta, "Kk": np.kron(np.ones((S, S)), np.eye(K)), "H": H}
+    Eeta = np.stack([np.outer(e, e) for e in eye]) if ordered else eye[None]
+    return {"KV": SigV, "KhV": KhV, "KhhV": gamma * KhV @ G.T, "Sig": Sig, "Eeta": Eeta,
+            "Kk": np.kron(np.ones((S, S)), np.eye(K)), "H": H}
+
+
+def eta_block(blocks: dict[str, np.ndarray], j: int, idx: np.ndarray | None = None
+              ) -> np.ndarray:
+    """Unit-scale covariance ``Sigma (x) Eeta[j]`` of eta's component group j over h's
+    entries (state-major, s K + i), or over the entries ``idx`` only (without forming the
+    rest)."""
+    Sig, E = blocks["Sig"], blocks["Eeta"][j]
+    if idx is None:
+        return np.kron(Sig, E)
+    K = E.shape[0]
+    return Sig[np.ix_(idx // K, idx // K)] * E[np.ix_(idx % K, idx % K)]
 
 
 def joint_covariance(blocks: dict[str, np.ndarray], var: np.ndarray, M: int) -> np.ndarray:
     """Prior covariance of ``y = (V_1..V_M, h_1..h_M)`` (h_m flattened state-major) for the
     variances ``var`` = squares of the scales in the order of :func:`scale_names`."""
     s = np.sqrt(np.asarray(var, dtype=np.float64))
-    Keta = blocks["Keta"]
-    if s.size != 2 * (Keta.shape[0] + 2):
-        raise ValueError(f"joint_covariance: {s.size} variances for {Keta.shape[0]} "
-                         f"action-preference blocks (want {2 * (Keta.shape[0] + 2)})")
+    n_eta = blocks["Eeta"].shape[0]
+    if s.size != 2 * (n_eta + 2):
+        raise ValueError(f"joint_covariance: {s.size} variances for {n_eta} "
+                         f"action-preference blocks (want {2 * (n_eta + 2)})")
     CV, Ck = pooling(s[0], s[1], M), pooling(s[-2], s[-1], M)
     VV = np.kron(CV, blocks["KV"])
     hV = np.kron(CV, blocks["KhV"])
     hh = np.kron(CV, blocks["KhhV"]) + np.kron(Ck, blocks["Kk"])
-    for d in range(Keta.shape[0]):
-        hh += np.kron(pooling(s[2 + 2 * d], s[3 + 2 * d], M), Keta[d])
+    for j in range(n_eta):
+        hh += np.kron(pooling(s[2 + 2 * j], s[3 + 2 * j], M), eta_block(blocks, j))
     return np.block([[VV, hV.T], [hV, hh]])
 
 
@@ -479,7 +491,7 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
     blocks = base_blocks(T, float(mdp.gamma), ss.n_gap, ss.n_relvel, options.ridge,
                          np.asarray(ss.action_center(np.arange(A)), dtype=np.float64)
                          if ordered else None, ordered)
-    names = scale_names(blocks["Keta"].shape[0])
+    names = scale_names(blocks["Eeta"].shape[0])
     if options.scale_values is not None and len(options.scale_values) != len(names):
         # only the ordered prior's count depends on A (the options record checked the six)
         _fail(f"scale_values: {len(options.scale_values)} numbers, this model has "
@@ -492,8 +504,9 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
     mi = np.repeat(vis_m, K)
     same = (mi[:, None] == mi[None, :]).astype(np.float64)
     parts: list[np.ndarray] = []
-    for X in (blocks["KhhV"], *blocks["Keta"], blocks["Kk"]):
-        X = X[np.ix_(si, si)]
+    for X in (blocks["KhhV"][np.ix_(si, si)],
+              *(eta_block(blocks, j, si) for j in range(blocks["Eeta"].shape[0])),
+              blocks["Kk"][np.ix_(si, si)]):
         parts += [X, X * same]
     B = np.stack(parts)
     del parts
@@ -711,7 +724,7 @@ def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
         loglik_obs = np.einsum("msa,dmsa->dm", data["N"], logpol)
         out = {"policy": policy, "reward": reward, "value": V, "loglik": loglik_obs.sum(1),
                "loglik_section": loglik_obs}
-        for name, val in zip(scale_names(data["Keta"].shape[0]), data["scales"], strict=True):
+        for name, val in zip(scale_names(data["Eeta"].shape[0]), data["scales"], strict=True):
             out[name] = np.full(D, float(val))
         return out
 
@@ -752,7 +765,7 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions 
     opts = StructuredOptions.make(overrides, base=options or StructuredOptions())
     data, draws = nuts.run_model(prepare, build, N, n_traj, mdp, opts, seed=seed,
                                  workers=workers, scheduler=scheduler, progress=progress)
-    names = scale_names(data["Keta"].shape[0]) if "Keta" in data else SCALE_NAMES
+    names = scale_names(data["Eeta"].shape[0]) if "Eeta" in data else SCALE_NAMES
     if "scales" in data:
         scales = np.asarray(data["scales"], dtype=np.float64)
     else:  # scales="sample": their posterior means (the diagnostics hold their draws' R-hat)
