@@ -55,6 +55,7 @@ def one(truth: str, seed: int, args: argparse.Namespace, work: Path) -> dict[str
     settings = {name: dict(nuts) for name in ("structured", "smooth_bc", "thesis")}
     for name in ("structured", "smooth_bc"):  # the ablation keeps the model's own prior
         settings[name]["action_prior"] = args.action_prior
+        settings[name]["anisotropy"] = args.anisotropy
     out = evaluate(traj, mdp, truth_arrays["bounds"], truth=truth_arrays, fraction=0.2,
                    split_seed=seed, method="mcmc", progress=args.progress, fitter=_fitter,
                    compare_models=gen.DEFAULT_MODELS, curve=True, unseen=True, calibrate=True,
@@ -156,6 +157,10 @@ def across_seeds(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _anisotropy(text: str) -> float | None:
+    return None if text == "auto" else float(text)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1")
@@ -167,6 +172,9 @@ def main() -> None:
     ap.add_argument("--action-prior", choices=("exchangeable", "ordered"),
                     default=StructuredOptions().action_prior,
                     help="StructuredOptions.action_prior of structured and smooth_bc")
+    ap.add_argument("--anisotropy", type=_anisotropy, default=StructuredOptions().anisotropy,
+                    help="StructuredOptions.anisotropy of structured and smooth_bc: a number, "
+                         "or 'auto' (empirical Bayes, the default)")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()

@@ -8,7 +8,8 @@ truth's bounds), each replication
 
 1. draws ``(V_m, h_m)`` for every section from the model's own prior at fixed scales
    (``--scales``, default: round values near the empirical-Bayes scales of the 1,500-vehicle
-   benchmark; the default model fixes its scales, so they are not drawn and have no rank),
+   benchmark) and a fixed grid anisotropy (``--anisotropy``, default 10); the default model
+   fixes both by empirical Bayes, so they are not drawn and have no rank,
 2. draws the counts ``N[m, s, :] ~ Multinomial(visits[m, s], pi_m(s, .))``,
 3. fits the model with the same fixed scales (one NUTS chain, ``--warmup`` + ``--draws``,
    thinned to ``--keep`` draws),
@@ -49,7 +50,7 @@ def say(msg: str) -> None:
 
 
 def setup(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis",
-          action_prior: str = "ordered") -> dict:
+          action_prior: str = "ordered", anisotropy: float = 10.0) -> dict:
     """The transition model, the visit counts and the fixed-scale prior's pieces, on the
     ``statespace`` (a preset name or a TOML file of bin edges) of a simulated run."""
     from mergeirl import runfolder as rf
@@ -69,7 +70,8 @@ def setup(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis",
         traj, mdp = rf.load_trajectories(Path(d) / "run"), rf.load_mdp(Path(d) / "run")
     N, n_traj = task_counts(traj, truth["bounds"], mdp.n_states, mdp.n_actions)
     visits = N.sum(axis=2).astype(np.int64)
-    opt = st.StructuredOptions(scale_values=tuple(scales), action_prior=action_prior)
+    opt = st.StructuredOptions(scale_values=tuple(scales), action_prior=action_prior,
+                               anisotropy=anisotropy)
     # every visited cell's pattern is fixed by the visits, so the conditional of the
     # unvisited part is the same in every replication: compute it once
     base = st.prepare(np.where(visits[..., None] > 0, 1.0, 0.0) * np.ones(N.shape), n_traj,
@@ -141,8 +143,8 @@ _CTX: dict = {}
 
 
 def _init(vehicles: int, scales: tuple[float, ...], statespace: str = "thesis",
-          action_prior: str = "ordered") -> None:
-    _CTX.update(setup(vehicles, scales, statespace, action_prior))
+          action_prior: str = "ordered", anisotropy: float = 10.0) -> None:
+    _CTX.update(setup(vehicles, scales, statespace, action_prior, anisotropy))
 
 
 def _work(args: tuple[int, int, int, int]) -> tuple[list[int], list[str]]:
@@ -167,6 +169,10 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--action-prior", choices=tuple(DEFAULT_SCALES), default="ordered",
                     help="StructuredOptions.action_prior")
+    ap.add_argument("--anisotropy", type=float, default=10.0,
+                    help="the grid field's fixed anisotropy (StructuredOptions.anisotropy; "
+                         "default: a round value near the empirical-Bayes choice of the "
+                         "benchmark's runs)")
     ap.add_argument("--scales", type=float, nargs="+", default=None,
                     help="the fixed scales in structured.scale_names's order (default: "
                          "DEFAULT_SCALES of the action prior)")
@@ -188,11 +194,12 @@ def main() -> int:
         with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"),
                                  initializer=_init,
                                  initargs=(args.vehicles, tuple(args.scales), args.statespace,
-                                           args.action_prior)
+                                           args.action_prior, args.anisotropy)
                                  ) as ex:
             res = list(ex.map(_work, jobs))
     else:
-        _init(args.vehicles, tuple(args.scales), args.statespace, args.action_prior)
+        _init(args.vehicles, tuple(args.scales), args.statespace, args.action_prior,
+              args.anisotropy)
         res = [_work(j) for j in jobs]
     ranks = np.asarray([r for r, _ in res])
     names = res[0][1]
@@ -205,6 +212,7 @@ def main() -> int:
     out = {"command": " ".join(["benchmarks/sbc_structured.py", *sys.argv[1:]]),
            "grid": args.statespace, "vehicles": args.vehicles,
            "action_prior": args.action_prior, "scales_fixed": list(args.scales),
+           "anisotropy": args.anisotropy,
            "reps": args.reps,
            "warmup": args.warmup, "draws": args.draws, "keep": args.keep, "bins": bins,
            "p_values": pv, "p_min": pmin, "p_min_bonferroni": min(1.0, pmin * len(pv)),

@@ -307,6 +307,11 @@ def test_structured_model_end_to_end_on_a_run_folder(run_dir):
     from mergeirl.inference.structured import scale_names
 
     assert list(summary["scales"]["values"]) == list(scale_names(6))
+    # the grid's anisotropy is left to empirical Bayes (alone, the scales being given), and
+    # the 1-4 section comparison reuses it instead of searching again
+    rho = summary["scales"]["anisotropy"]
+    assert rho["how"] == "empirical Bayes" and rho["value"] > 0 and rho["log_sd"] is not None
+    assert summary["model_comparison"]["anisotropy"] == rho["value"]
     with np.load(run_dir / "posterior.npz") as f:
         assert str(f["model"]) == "structured"
         M, S, A = f["policy_mean"].shape

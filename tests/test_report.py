@@ -112,13 +112,16 @@ def test_report_shows_rank_plots_models_side_by_side_and_scales(tmp_path, make_s
                     policy_mean=pol, reward_mean=np.log(pol), model=np.array(model))
     summary = io.read_json(tmp_path / "summary.json")
     summary["scales"] = {"values": {"sigma_V": 0.5, "tau_V": 0.01},
-                         "log_sd": {"sigma_V": 0.2, "tau_V": 1.5}}
+                         "log_sd": {"sigma_V": 0.2, "tau_V": 1.5}, "how": "given",
+                         "anisotropy": {"value": 23.75, "log_sd": 0.15,
+                                        "how": "empirical Bayes"}}
     io.write_json(tmp_path / "summary.json", summary)
     html = report_run(tmp_path, dpi=40, progress=False).read_text()
     for name in ("rank_plots", "models_policies", "models_rewards"):
         assert (tmp_path / f"{name}.png").exists(), name
         assert f"{name}.png" in html
     assert "Scales of the structured model" in html and "sigma_V" in html
+    assert "anisotropy (gap / relvel)" in html and "23.75" in html and "given" in html
     # the per-model files are not mistaken for independent runs of Fig 4.12
     from mergeirl.report import _runs
 

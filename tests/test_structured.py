@@ -48,6 +48,7 @@ def tiny_counts(mdp: MDP, M: int = 2, seed: int = 1, per_state: int = 30,
 def options(prior: str = "exchangeable", **kw) -> st.StructuredOptions:
     kw.setdefault("whiten_dtype", "float64")  # exact identities; float32 has its own test
     kw.setdefault("scale_values", SCALES if prior == "exchangeable" else ORDERED_SCALES)
+    kw.setdefault("anisotropy", 1.0)  # fixed: the default chooses it by empirical Bayes
     return st.StructuredOptions(action_prior=prior, **kw)
 
 
@@ -61,14 +62,17 @@ def density(N: np.ndarray, mdp: MDP, opt: st.StructuredOptions) -> tuple[dict, s
 # an independent construction of the prior of the visited cells' centred logits
 
 
-def _grid_precision(n_gap: int, n_relvel: int, ridge: float) -> np.ndarray:
-    """RW1 precision from the grid coordinates (neighbours: city-block distance 1)."""
+def _grid_precision(n_gap: int, n_relvel: int, ridge: float, rho: float = 1.0) -> np.ndarray:
+    """RW1 precision from the grid coordinates (neighbours: city-block distance 1), the
+    pairs one gap bin apart weighted rho^(1/2), one relvel bin apart rho^(-1/2)."""
     g, v = np.divmod(np.arange(n_gap * n_relvel), n_relvel)
-    adj = (np.abs(g[:, None] - g[None]) + np.abs(v[:, None] - v[None])) == 1
+    dg, dv = np.abs(g[:, None] - g[None]), np.abs(v[:, None] - v[None])
+    adj = np.sqrt(rho) * ((dg == 1) & (dv == 0)) + ((dg == 0) & (dv == 1)) / np.sqrt(rho)
     return np.diag(adj.sum(1)) - adj + ridge * np.eye(g.size)
 
 
-def _h_map(mdp: MDP, M: int, ridge: float, prior: str = "exchangeable") -> np.ndarray:
+def _h_map(mdp: MDP, M: int, ridge: float, prior: str = "exchangeable", rho: float = 1.0
+           ) -> np.ndarray:
     """The linear map from standard normals (Vbar, V_m, ebar, e_m, kbar, k_m) to all
     sections' centred logits h_m(s, i), written out from the model's definition (ordered:
     component i of eta, the degree-(i+1) polynomial's, has its own pair of scales)."""
@@ -92,7 +96,8 @@ def _h_map(mdp: MDP, M: int, ridge: float, prior: str = "exchangeable") -> np.nd
         sV, tV, sk, tk = sc[0], sc[1], sc[-2], sc[-1]
         se, te = np.asarray(sc[2:-2:2]), np.asarray(sc[3:-2:2])
     Lc = np.linalg.cholesky(np.linalg.inv(_grid_precision(mdp.statespace.n_gap,
-                                                          mdp.statespace.n_relvel, ridge)))
+                                                          mdp.statespace.n_relvel, ridge,
+                                                          rho)))
     P = np.eye(S) - 1.0 / S
     n_in = (1 + M) * S + (1 + M) * S * K + (1 + M) * K
     cols = []
@@ -156,17 +161,22 @@ def test_ordered_basis_is_orthonormal_polynomials_of_the_accelerations():
                                  "tau_eta_2", "sigma_kappa", "tau_kappa")
 
 
-def test_the_default_prior_is_ordered():
+def test_the_default_prior_is_ordered_with_the_anisotropy_left_to_empirical_bayes():
     assert st.StructuredOptions().action_prior == "ordered"
+    assert st.StructuredOptions().anisotropy is None
+    # the config's spelling: "auto" (TOML has no null) or a number
+    assert st.StructuredOptions.from_table({"anisotropy": "auto"}).anisotropy is None
+    assert st.StructuredOptions.from_table({"anisotropy": 12}).anisotropy == 12.0
 
 
-@pytest.mark.parametrize("prior", PRIORS)
-def test_potential_is_minus_log_posterior_up_to_a_constant(prior):
+@pytest.mark.parametrize("prior, rho", [("exchangeable", 1.0), ("ordered", 1.0),
+                                        ("ordered", 6.0), ("exchangeable", 0.2)])
+def test_potential_is_minus_log_posterior_up_to_a_constant(prior, rho):
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
-    opt = options(prior)
+    opt = options(prior, anisotropy=rho)
     data, dens = density(N, mdp, opt)
-    A_map = _h_map(mdp, 2, opt.ridge, prior)
+    A_map = _h_map(mdp, 2, opt.ridge, prior, rho)
     Sig = (A_map @ A_map.T)[np.ix_(data["vis"], data["vis"])]
     rng = np.random.default_rng(5)
     vals = []
@@ -317,6 +327,8 @@ def test_prepare_rejects_bad_input_with_one_line(bad, match):
     (dict(action_prior="ordered", scales="sample"), "action_prior: \"ordered\" needs scales"),
     (dict(temper=0.0), "temper: must be greater than 0"),
     (dict(whiten_dtype="float16"), "whiten_dtype: must be one of"),
+    (dict(anisotropy=0.0), "anisotropy: must be greater than 0"),
+    (dict(anisotropy="wide"), "anisotropy: must be a number"),
 ])
 def test_bad_options_are_refused_with_one_line_naming_the_option(bad, match):
     with pytest.raises(InputError, match=match) as e:
@@ -383,9 +395,9 @@ def test_simulation_based_calibration_on_a_tiny_mdp():
     """SBC (Talts et al. 2018): prior draw -> data -> fit; ranks of the truth among thinned
     posterior draws are uniform for the log-likelihood, values and policy entries (visited
     and unvisited cells), chi-square over 5 bins, Bonferroni over the quantities tested.
-    The default (ordered) prior; the exchangeable one shares every step but the basis and
-    the scale patterns, which test_potential_is_minus_log_posterior_up_to_a_constant checks
-    for both."""
+    The default (ordered) prior with an anisotropic grid field (fixed: the prior's draws
+    need it); the exchangeable one shares every step but the basis and the scale patterns,
+    which test_potential_is_minus_log_posterior_up_to_a_constant checks for both."""
     from scipy import stats
 
     mdp = tiny_mdp(seed=3)
@@ -393,7 +405,7 @@ def test_simulation_based_calibration_on_a_tiny_mdp():
     visits = np.full((2, 9), 25)
     visits[0, 4] = 0
     visits[1, :3] = 2
-    opt = options("ordered")
+    opt = options("ordered", anisotropy=4.0)
     base = st.prepare(np.ones((2, 9, 3)), np.ones(2), mdp, opt)
     reps, L = 40, 19
     ranks = []
@@ -459,3 +471,70 @@ def test_fit_with_every_parameter_sampled_reports_the_scales_posterior_mean():
     assert all(v > 0 for v in sc["values"].values())
     with pytest.raises(InputError, match="set action_prior = \"exchangeable\""):
         st.fit(tiny_counts(mdp), np.ones(2), mdp, scales="sample")
+
+
+def test_grid_covariance_and_its_derivative_in_the_log_anisotropy():
+    for rho in (1.0, 0.3, 8.0):
+        Sig, dSig = st.grid_covariance(4, 3, 0.01, rho)
+        np.testing.assert_allclose(Sig, np.linalg.inv(_grid_precision(4, 3, 0.01, rho)),
+                                   rtol=1e-10, atol=1e-10)
+        e = 1e-5
+        up = st.grid_covariance(4, 3, 0.01, rho * np.exp(e))[0]
+        down = st.grid_covariance(4, 3, 0.01, rho * np.exp(-e))[0]
+        np.testing.assert_allclose(dSig, (up - down) / (2 * e), rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(st.rw1_structure(4, 3), st.rw1_structure(4, 3, 1.0))
+    Rg, Rv = st.rw1_parts(4, 3)
+    np.testing.assert_allclose(st.rw1_structure(4, 3, 4.0), 2.0 * Rg + 0.5 * Rv)
+
+
+def _field_counts(mdp: MDP, along: str, seed: int = 1) -> np.ndarray:
+    """Two sections' counts whose degree-1 preference varies along one grid axis only."""
+    rng = np.random.default_rng(seed)
+    x = mdp.statespace.action_center(np.arange(3)) / 6.1
+    g, v = np.divmod(np.arange(9), 3)
+    a, b = (v, g) if along == "relvel" else (g, v)
+    beta = 2.5 * (a - 1) ** 2 - 1 + 0.3 * b
+    return np.stack([[rng.multinomial(400, np.exp(bb * x) / np.exp(bb * x).sum())
+                      for bb in beta + 0.5 * m] for m in range(2)]).astype(np.float64)
+
+
+def _eb_at(mdp: MDP, data: dict, log_rho: float, omega: np.ndarray) -> tuple:
+    """``_eb_terms`` of the prepared counts at the log anisotropy and log-variances given."""
+    c = mdp.statespace.action_center(np.arange(3))
+    pat = [st.visited_patterns(st.base_blocks(mdp.T, mdp.gamma, 3, 3, 0.01, c, True,
+                                              float(np.exp(log_rho)), d),
+                               data["vis_m"], data["vis_s"]) for d in (False, True)]
+    return st._eb_terms(omega, pat[0], data["n"], data["H"], 1.0, 1.0, None, pat[1], log_rho)
+
+
+def test_empirical_bayes_chooses_the_anisotropy_the_field_has():
+    """A preference that changes fast along relvel and slowly along gap: rho well above 1;
+    the transposed field: well below 1.  The gradient in log rho (envelope theorem, as for
+    the scales) agrees with finite differences of the Laplace log marginal to 3%."""
+    mdp = tiny_mdp()
+    rhos = {}
+    for along in ("relvel", "gap"):
+        N = _field_counts(mdp, along)
+        data = st.prepare(N, np.ones(2), mdp, st.StructuredOptions())
+        rhos[along] = float(data["anisotropy"])
+        assert np.isfinite(data["anisotropy_log_sd"])
+        omega = 2 * np.log(data["scales"])
+        for lr in (0.0, 1.0):
+            drho = _eb_at(mdp, data, lr, omega)[2]
+            fd = (_eb_at(mdp, data, lr + 1e-4, omega)[0]
+                  - _eb_at(mdp, data, lr - 1e-4, omega)[0]) / 2e-4
+            assert abs(drho - fd) < 0.03 * abs(fd), (along, lr, drho, fd)
+    assert rhos["relvel"] > 5 and rhos["gap"] < 0.2, rhos
+
+
+def test_given_scales_with_the_anisotropy_left_to_empirical_bayes():
+    """scale_values fix the scales; anisotropy = None still chooses rho (alone), and a
+    fixed anisotropy is used as given."""
+    mdp = tiny_mdp()
+    N = _field_counts(mdp, "relvel")
+    free = st.prepare(N, np.ones(2), mdp, options("ordered", anisotropy=None))
+    np.testing.assert_array_equal(free["scales"], ORDERED_SCALES)
+    assert free["anisotropy"] > 3
+    fixed = st.prepare(N, np.ones(2), mdp, options("ordered", anisotropy=2.5))
+    assert fixed["anisotropy"] == 2.5 and np.isnan(fixed["anisotropy_log_sd"])
+    np.testing.assert_allclose(fixed["Sig"], st.grid_covariance(3, 3, 0.01, 2.5)[0])

@@ -5,12 +5,15 @@ simulate the demo's traffic (1,500 vehicles), hold out a fifth of the vehicles (
 ``mergeirl.evaluate``), and on the learning curve's nested subsets of the training vehicles
 (``mergeirl.generalise.learning_curve``'s order) fit tuned behaviour cloning and the
 structured model with each action prior of ``--priors``
-(``StructuredOptions.action_prior``), every NUTS fit 2 chains x (100 + 200), on the true
-sections.  Prints one JSON line per fraction: each prior's held-out log-likelihood per step,
+(``StructuredOptions.action_prior``) and each grid anisotropy of ``--anisotropy``
+(``StructuredOptions.anisotropy``, ``auto``: empirical Bayes), every NUTS fit 2 chains x
+(100 + 200), on the true sections.  Prints one JSON line per fraction: each prior's held-out log-likelihood per step,
 its paired difference from bc with the standard error over held-out vehicles, the share of
 bc's gap to the true policies it closes, its policy error, and the empirical-Bayes scales.
 
     .venv/bin/python benchmarks/research/action_prior_thin_data.py --truth planning --seed 0
+    .venv/bin/python benchmarks/research/action_prior_thin_data.py --truth myopic \
+        --priors ordered --anisotropy 1,auto
 """
 
 from __future__ import annotations
@@ -44,6 +47,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--fractions", default="0.02,0.05,0.1")
     ap.add_argument("--priors", default="exchangeable,ordered")
+    ap.add_argument("--anisotropy", default="auto",
+                    help="comma-separated grid anisotropies to fit with each prior "
+                         "(StructuredOptions.anisotropy; auto: empirical Bayes, the default)")
     ap.add_argument("--vehicles", type=int, default=1500)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
@@ -68,13 +74,19 @@ def main() -> None:
         line: dict[str, Any] = {"truth": args.truth, "seed": args.seed, "fraction": frac,
                                 "vehicles": n}
         seconds, scales = {}, {}
+        rhos = args.anisotropy.split(",")
         for prior in args.priors.split(","):
-            t0 = time.perf_counter()
-            f = gen.fit_models(sub, mdp, b, ["structured"], fitter=_fitter, seed=args.seed,
-                               settings={"structured": {**nuts, "action_prior": prior}})
-            fits[prior] = f["structured"]
-            seconds[prior] = time.perf_counter() - t0
-            scales[prior] = f["structured"].info["scales"]["values"]
+            for rho in rhos:
+                key = prior if len(rhos) == 1 else f"{prior}/anisotropy={rho}"
+                t0 = time.perf_counter()
+                opts = {**nuts, "action_prior": prior,
+                        "anisotropy": None if rho == "auto" else float(rho)}
+                f = gen.fit_models(sub, mdp, b, ["structured"], fitter=_fitter,
+                                   seed=args.seed, settings={"structured": opts})
+                fits[key] = f["structured"]
+                seconds[key] = time.perf_counter() - t0
+                sc = f["structured"].info["scales"]
+                scales[key] = {**sc["values"], "anisotropy": sc["anisotropy"]["value"]}
         pv = gen.per_vehicle(fits, test, vehicles, truth)
         score = {k: float(v[0].sum() / v[1].sum()) for k, v in pv.items()}
         pe = gen.policy_errors(fits, truth, sub)

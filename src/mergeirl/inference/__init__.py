@@ -188,9 +188,10 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
         mc["seconds"] = time.perf_counter() - t0
         extra["model_comparison"] = mc
     if opts.model == "structured" and opts.structured.compare:
-        scales = result.summary().get("scales", {}).get("values")
-        extra["model_comparison"] = _compare_structured(traj, mdp, bounds, opts, rf.load_road(run),
-                                                        scales)
+        fitted = result.summary().get("scales", {})
+        extra["model_comparison"] = _compare_structured(
+            traj, mdp, bounds, opts, rf.load_road(run), fitted.get("values"),
+            (fitted.get("anisotropy") or {}).get("value"))
     from mergeirl.inference.netcdf import VehicleCounts
 
     # each vehicle's counts feed posterior.nc's log-likelihood, which only samplers write
@@ -201,12 +202,12 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
 
 
 def _compare_structured(traj: Any, mdp: MDP, bounds: np.ndarray, opts: InferOptions,
-                        road: tuple[float, float], scales: dict[str, float] | None
-                        ) -> dict[str, Any]:
+                        road: tuple[float, float], scales: dict[str, float] | None,
+                        anisotropy: float | None = None) -> dict[str, Any]:
     """The thesis's hypothesis in the structured model: held-out scores for 1-4 sections
-    (and the run's), each fitted at its Laplace mode with the main fit's scales (no
-    sampling, no second empirical-Bayes search).  The scales' posterior is the main fit's
-    (``tau`` against ``sigma``: how much the sections differ)."""
+    (and the run's), each fitted at its Laplace mode with the main fit's scales and grid
+    anisotropy (no sampling, no second empirical-Bayes search).  The scales' posterior is
+    the main fit's (``tau`` against ``sigma``: how much the sections differ)."""
     from mergeirl.inference import structured
     from mergeirl.inference.compare import compare_sections
 
@@ -216,6 +217,8 @@ def _compare_structured(traj: Any, mdp: MDP, bounds: np.ndarray, opts: InferOpti
         values = [float(v) for v in scales.values()]  # in structured.scale_names's order
         # a scale of 0 (values off) stays off: prepare drops its patterns
         so = dataclasses.replace(so, scale_values=tuple(max(v, 1e-6) for v in values))
+    if anisotropy is not None and so.anisotropy is None:
+        so = dataclasses.replace(so, anisotropy=float(anisotropy))
 
     def fit_policy(Nk: np.ndarray, nk: np.ndarray) -> np.ndarray:
         return structured.laplace_policy(structured.prepare(Nk, nk, mdp, so), so.soft)
@@ -224,5 +227,6 @@ def _compare_structured(traj: Any, mdp: MDP, bounds: np.ndarray, opts: InferOpti
                           road=road)
     mc["fit"] = "Laplace mode at the main fit's scales"
     mc["scales"] = scales
+    mc["anisotropy"] = so.anisotropy
     mc["seconds"] = time.perf_counter() - t0
     return mc

@@ -180,6 +180,13 @@ class StructuredOptions(NUTSOptions):
                                     "one per degree of the orthonormal polynomials in the "
                                     "actions' accelerations (ordered: smooth in the "
                                     "acceleration where the data say so)")
+    anisotropy: float | None = option(None, gt=0, cli=False,
+                                      help="structured: how much more the grid field's "
+                                           "neighbours along gap agree than those along "
+                                           "relvel (rho of the random walk's weights "
+                                           "rho^(1/2), rho^(-1/2)); \"auto\": chosen by "
+                                           "empirical Bayes with the scales (scales = "
+                                           "\"sample\": 1)")
     scale_values: tuple[float, ...] | None = option(None, cli=False,
                                                     help="structured: the scales by hand "
                                                          "instead of empirical Bayes (six; "

@@ -23,8 +23,13 @@ T phi`` leaves every logit unchanged) is pinned only by the prior.
 
 Prior.  Each field (``V`` and each component of ``eta`` in the basis H) is a Gaussian
 Markov random field over the n_gap x n_relvel grid with precision ``R + ridge I`` (R: the
-first-order random walk over 4-neighbour cells, Rue & Held 2005 Sec. 3.3.2; the ridge
-makes it proper).  Sections share strength by ``X_m = Xbar + tau_X Z_m``, ``Xbar =
+first-order random walk over 4-neighbour cells, Rue & Held 2005 Sec. 3.3.2, its pairs
+along gap weighted ``rho^(1/2)`` and along relvel ``rho^(-1/2)``; the ridge makes it
+proper).  The anisotropy rho is shared by every field and chosen by empirical Bayes with
+the scales (``anisotropy = None``, the default; prior log rho ~ N(0, 2^2)): a driver's
+preferences change faster from one relvel bin to the next (10 ft/s) than from one gap bin
+to the next (14 ft), and one isotropic smoothness would have to follow the rougher
+direction.  Sections share strength by ``X_m = Xbar + tau_X Z_m``, ``Xbar =
 sigma_X Zbar`` (Zbar, Z_m standard GMRF draws), i.e. ``Cov(X_m, X_m') = (sigma_X^2 +
 tau_X^2 [m = m']) (R + ridge I)^-1``; likewise ``k_m = kbar + tau_kappa z_m``, ``kbar =
 sigma_kappa zbar`` with iid normal components.  Scales are half-normal(``scale_prior``).
@@ -78,7 +83,10 @@ their half-normal prior of the Laplace approximation of ``log p(N | scales)``, w
 field integrated out (gradient by the envelope theorem, ignoring the third derivative of
 the log-likelihood in ``log|F + Q|``; L-BFGS-B with its first step one unit of log-variance,
 each inner Newton solve warm-started from the previous mode, ``eb_maxiter`` iterations: the
-policy at visited cells hardly moves with the scales).  ``scale_values`` sets them by hand (SBC, tests).
+policy at visited cells hardly moves with the scales).  ``scale_values`` sets them by hand (SBC, tests); the anisotropy is then still chosen
+by empirical Bayes, alone, unless ``anisotropy`` fixes it.  Its gradient is the scales'
+formula with the patterns' derivatives in log rho (:func:`base_blocks` with
+``derivative=True``).
 The scales are then constants (``Density.scale_names`` is empty, ``derive`` still
 returns them per draw); ``prepare`` reports them with an approximate sd of each
 log-scale (L-BFGS's inverse-Hessian estimate; indicative only).  A large ``tau_eta``
@@ -96,6 +104,8 @@ mix, as the argument above predicts (docs/inference.md).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -115,29 +125,48 @@ SCALE_NAMES = ("sigma_V", "tau_V", "sigma_eta", "tau_eta", "sigma_kappa", "tau_k
 EB_FTOL = 0.05  # nats of the Laplace log marginal: smaller gains do not move the policy
 EB_PATIENCE = 2  # iterations
 JITTER = 1e-10  # relative, added to diagonals whose Cholesky would be singular to round-off
+# the grid's anisotropy rho (neighbours along gap agree rho times more than along relvel):
+# log rho ~ N(0, 2^2) when empirical Bayes chooses it, within [1/ANISOTROPY_MAX, ANISOTROPY_MAX]
+ANISOTROPY_PRIOR_SD = 2.0
+ANISOTROPY_MAX = 1000.0
 
 
 # ------------------------------------------------------------------------------------------
 # prior building blocks
 
 
-def rw1_structure(n_gap: int, n_relvel: int) -> np.ndarray:
-    """Structure matrix of the first-order random walk on the grid (Rue & Held 2005, Eq 3.30).
-
-    ``R[s, s] = number of 4-neighbours``, ``R[s, t] = -1`` for neighbours; state ``s = g *
-    n_relvel + v``.  ``x^T R x = sum over neighbour pairs (x_s - x_t)^2``.
-    """
+def rw1_parts(n_gap: int, n_relvel: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first-order random walk's structure matrices along gap and along relvel (Rue &
+    Held 2005, Eq 3.30): ``x^T R_gap x`` sums ``(x_s - x_t)^2`` over the neighbour pairs that
+    differ in the gap bin, ``x^T R_relvel x`` over those that differ in the relvel bin;
+    state ``s = g * n_relvel + v``."""
     S = n_gap * n_relvel
-    R = np.zeros((S, S))
+    Rg, Rv = np.zeros((S, S)), np.zeros((S, S))
     for g in range(n_gap):
         for v in range(n_relvel):
             s = g * n_relvel + v
-            for t in ((s + n_relvel) if g + 1 < n_gap else None, (s + 1) if v + 1 < n_relvel else None):
+            for R, t in ((Rg, (s + n_relvel) if g + 1 < n_gap else None),
+                         (Rv, (s + 1) if v + 1 < n_relvel else None)):
                 if t is not None:
                     R[s, s] += 1.0
                     R[t, t] += 1.0
                     R[s, t] = R[t, s] = -1.0
-    return R
+    return Rg, Rv
+
+
+def rw1_structure(n_gap: int, n_relvel: int, anisotropy: float = 1.0) -> np.ndarray:
+    """Structure matrix of the first-order random walk on the grid,
+    ``R = rho^(1/2) R_gap + rho^(-1/2) R_relvel`` (:func:`rw1_parts`) with ``rho =
+    anisotropy``: rho > 1 asks neighbours along gap to agree more than neighbours along
+    relvel (the weights' geometric mean stays 1, so the field's overall scale is the
+    variances' alone).  ``rho = 1``: ``R[s, s]`` = number of 4-neighbours, ``R[s, t] = -1``
+    for neighbours (Rue & Held 2005, Eq 3.30).
+    """
+    Rg, Rv = rw1_parts(n_gap, n_relvel)
+    if anisotropy == 1.0:
+        return Rg + Rv
+    w = float(np.sqrt(anisotropy))
+    return w * Rg + Rv / w
 
 
 def helmert(n: int) -> np.ndarray:
@@ -186,23 +215,41 @@ def pooling(sigma: float, tau: float, M: int) -> np.ndarray:
     return sigma**2 * np.ones((M, M)) + tau**2 * np.eye(M)
 
 
+def grid_covariance(n_gap: int, n_relvel: int, ridge: float, anisotropy: float = 1.0
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``Sigma = (R + ridge I)^-1`` (R: :func:`rw1_structure` with ``anisotropy`` rho) and
+    its derivative in log rho, ``-Sigma R' Sigma`` with ``R' = (rho^(1/2) R_gap -
+    rho^(-1/2) R_relvel) / 2``."""
+    Rg, Rv = rw1_parts(n_gap, n_relvel)
+    w = float(np.sqrt(anisotropy))
+    R = Rg + Rv if anisotropy == 1.0 else w * Rg + Rv / w
+    Sig = np.linalg.inv(R + ridge * np.eye(R.shape[0]))
+    Sig = 0.5 * (Sig + Sig.T)
+    dSig = -Sig @ (0.5 * (w * Rg - Rv / w)) @ Sig
+    return Sig, 0.5 * (dSig + dSig.T)
+
+
 def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: float,
-                centres: np.ndarray | None = None, ordered: bool = False
+                centres: np.ndarray | None = None, ordered: bool = False,
+                anisotropy: float = 1.0, derivative: bool = False
                 ) -> dict[str, np.ndarray]:
     """Unit-scale prior covariances of (V, h) within one section pair.
 
-    With ``Sigma = (R + ridge I)^-1``, ``Sigma_V = P Sigma P`` (P centres over states), H
-    the action basis (:func:`action_basis`) and ``G[(s, i), s'] = sum_a H[a, i] T[s, a,
-    s']`` (so ``H^T (T V)(s) = (G V)(s, .)``): ``KV = Sigma_V``, ``KhV = gamma G Sigma_V``,
-    ``KhhV = gamma^2 G Sigma_V G^T`` (V's share of Cov(h)), ``Sig`` and ``Eeta`` (n_eta, K,
-    K), eta's shares being ``Sigma (x) Eeta[j]`` (:func:`eta_block`): ``Eeta = [I]``
-    (exchangeable) or ``[e_d e_d^T for each degree d]`` (ordered), and ``Kk = 11^T (x) I``
-    (kappa's share).
+    With ``Sigma = (R + ridge I)^-1`` (:func:`grid_covariance`), ``Sigma_V = P Sigma P``
+    (P centres over states), H the action basis (:func:`action_basis`) and ``G[(s, i), s']
+    = sum_a H[a, i] T[s, a, s']`` (so ``H^T (T V)(s) = (G V)(s, .)``): ``KV = Sigma_V``,
+    ``KhV = gamma G Sigma_V``, ``KhhV = gamma^2 G Sigma_V G^T`` (V's share of Cov(h)),
+    ``Sig`` and ``Eeta`` (n_eta, K, K), eta's shares being ``Sigma (x) Eeta[j]``
+    (:func:`eta_block`): ``Eeta = [I]`` (exchangeable) or ``[e_d e_d^T for each degree d]``
+    (ordered), and ``Kk = 11^T (x) I`` (kappa's share).  ``derivative=True``: the same
+    blocks' derivatives in log ``anisotropy`` (each block is linear in Sigma; ``Kk`` does
+    not depend on it: zeros).
     """
     S, A, _ = T.shape
     K = A - 1
-    Sig = np.linalg.inv(rw1_structure(n_gap, n_relvel) + ridge * np.eye(S))
-    Sig = 0.5 * (Sig + Sig.T)
+    Sig, dSig = grid_covariance(n_gap, n_relvel, ridge, anisotropy)
+    if derivative:
+        Sig = dSig
     P = np.eye(S) - 1.0 / S
     SigV = P @ Sig @ P
     H = action_basis(np.arange(A, dtype=np.float64) if centres is None else centres, ordered)
@@ -210,8 +257,87 @@ def base_blocks(T: np.ndarray, gamma: float, n_gap: int, n_relvel: int, ridge: f
     KhV = gamma * G @ SigV
     eye = np.eye(K)
     Eeta = np.stack([np.outer(e, e) for e in eye]) if ordered else eye[None]
+    Kk = np.zeros((S * K, S * K)) if derivative else np.kron(np.ones((S, S)), np.eye(K))
     return {"KV": SigV, "KhV": KhV, "KhhV": gamma * KhV @ G.T, "Sig": Sig, "Eeta": Eeta,
-            "Kk": np.kron(np.ones((S, S)), np.eye(K)), "H": H}
+            "Kk": Kk, "H": H}
+
+
+@dataclass(frozen=True)
+class Pattern:
+    """One unit covariance pattern of the visited cells' centred logits (C K entries, cell
+    major): ``dense`` (C K, C K), or the Kronecker product of ``G`` (C, C) over the cells
+    and ``E`` (K, K) over the action basis's components, ``X[(c, i), (c', j)] = G[c, c']
+    E[i, j]`` (every pattern but V's is one: eta's are the grid covariance times a
+    component group, kappa's all ones times the identity)."""
+
+    dense: np.ndarray | None = None
+    G: np.ndarray | None = None
+    E: np.ndarray | None = None
+
+    def nonzero(self) -> list[tuple[int, int, float]]:
+        assert self.E is not None
+        i, j = np.nonzero(self.E)
+        return [(int(x), int(y), float(self.E[x, y])) for x, y in zip(i, j, strict=True)]
+
+    def add_to(self, Sig: np.ndarray, coef: float, K: int) -> None:
+        """``Sig += coef X`` in place."""
+        if self.dense is not None:
+            Sig += coef * self.dense
+            return
+        assert self.G is not None
+        C = self.G.shape[0]
+        S4 = Sig.reshape(C, K, C, K)
+        for i, j, e in self.nonzero():
+            S4[:, i, :, j] += (coef * e) * self.G
+
+    def quad(self, a: np.ndarray) -> float:
+        """``a^T X a``."""
+        if self.dense is not None:
+            return float(a @ self.dense @ a)
+        assert self.G is not None and self.E is not None
+        A = a.reshape(self.G.shape[0], -1)
+        return float(np.sum((self.G @ A) * (A @ self.E)))
+
+    def inner(self, W: np.ndarray) -> float:
+        """``<X, W>`` (Frobenius)."""
+        if self.dense is not None:
+            return float(np.vdot(self.dense, W))
+        assert self.G is not None
+        C = self.G.shape[0]
+        W4 = W.reshape(C, W.shape[0] // C, C, W.shape[0] // C)
+        return float(sum(e * np.vdot(self.G, W4[:, i, :, j]) for i, j, e in self.nonzero()))
+
+
+def pattern_sum(patterns: list[Pattern], coefs: np.ndarray, size: int, K: int) -> np.ndarray:
+    """``sum_j coefs_j X_j`` as a dense (size, size) matrix."""
+    Sig = np.zeros((size, size))
+    for p, c in zip(patterns, coefs, strict=True):
+        p.add_to(Sig, float(c), K)
+    return Sig
+
+
+def visited_patterns(blocks: dict[str, np.ndarray], vis_m: np.ndarray, vis_s: np.ndarray,
+                     values: bool = True) -> list[Pattern]:
+    """The unit covariance patterns of the visited cells' centred logits ``h_vis``, two per
+    scale pair (the pair's block over all visited cells, and over pairs in one section), in
+    the order of :func:`scale_names` (V's two dropped with ``values=False``): ``Cov(h_vis)
+    = sum_j scale_j^2 X_j``.  Of :func:`base_blocks`'s derivatives, kappa's patterns (which
+    do not depend on the grid) are zero, as their ``Kk``."""
+    K = blocks["H"].shape[1]
+    C = vis_s.size
+    si = (vis_s[:, None] * K + np.arange(K)).ravel()
+    same_c = (vis_m[:, None] == vis_m[None, :]).astype(np.float64)
+    out: list[Pattern] = []
+    if values:
+        same = np.repeat(np.repeat(same_c, K, axis=0), K, axis=1)
+        X = blocks["KhhV"][np.ix_(si, si)]
+        out += [Pattern(dense=X), Pattern(dense=X * same)]
+    Sig_c = blocks["Sig"][np.ix_(vis_s, vis_s)]
+    for E in blocks["Eeta"]:
+        out += [Pattern(G=Sig_c, E=E), Pattern(G=Sig_c * same_c, E=E)]
+    ones = np.full((C, C), 1.0 if blocks["Kk"].any() else 0.0)
+    out += [Pattern(G=ones, E=np.eye(K)), Pattern(G=ones * same_c, E=np.eye(K))]
+    return out
 
 
 def eta_block(blocks: dict[str, np.ndarray], j: int, idx: np.ndarray | None = None
@@ -355,9 +481,10 @@ def posterior_mode(n: np.ndarray, H: np.ndarray, Sig: np.ndarray, temper: float,
 # empirical Bayes for the scales
 
 
-def _eb_terms(omega: np.ndarray, B: np.ndarray, n: np.ndarray, H: np.ndarray, temper: float,
-              scale_prior: float, h0: np.ndarray | None
-              ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+def _eb_terms(omega: np.ndarray, B: list[Pattern], n: np.ndarray, H: np.ndarray,
+              temper: float, scale_prior: float, h0: np.ndarray | None,
+              dB: list[Pattern] | None = None, log_rho: float = 0.0
+              ) -> tuple[float, np.ndarray, float, np.ndarray, np.ndarray]:
     """Laplace log marginal posterior of the log-variances ``omega`` and its gradient.
 
     ``J(omega) = temper loglik(h*) - h*^T Q h*/2 - log|I + Fh Sigma Fh|/2 + sum_j
@@ -366,15 +493,20 @@ def _eb_terms(omega: np.ndarray, B: np.ndarray, n: np.ndarray, H: np.ndarray, te
     the Jacobian of s -> omega, up to a constant); ``log|I + Fh Sigma Fh| = log|Sigma| +
     log|tF + Q|`` (Sylvester).  Gradient (envelope theorem at h*, F held fixed):
     ``dJ/dv_j = (a^T B_j a - <B_j, Fh B^-1 Fh>) / 2`` with ``a = Q h*`` (since ``Q - Q (tF +
-    Q)^-1 Q = Fh B^-1 Fh``).
+    Q)^-1 Q = Fh B^-1 Fh``).  With ``dB`` (the patterns' derivatives in the log anisotropy
+    ``log_rho``, whose prior is N(0, ANISOTROPY_PRIOR_SD^2)) the same formula with ``sum_j
+    v_j dB_j`` in place of B_j gives dJ/dlog rho.  The patterns are :class:`Pattern` (their
+    Kronecker structure keeps the products at O(C^2 K) where it applies).  Returns (J,
+    dJ/domega, dJ/dlog rho (0 without dB), h*, a).
     """
     v = np.exp(omega)
-    Sig = np.tensordot(v, B, axes=1)
+    C, K = n.shape[0], H.shape[1]
+    Sig = pattern_sum(B, v, C * K, K)
     # warm start from the previous mode h0 (the policy at the visited cells hardly moves
     # with the scales): a0 = Sigma^-1 h0, one Cholesky instead of several Newton steps
     a0 = None if h0 is None else sla.cho_solve((_chol(Sig), True), h0)
     h, a, LB, Fh = posterior_mode(n, H, Sig, temper, a0, tol=1e-4)
-    C, K = n.shape[0], H.shape[1]
+    del Sig
     ll = loglik_parts(h.reshape(C, K), n, H)[0]
     s = np.sqrt(v)
     J = (temper * ll - 0.5 * a @ h - np.log(np.diag(LB)).sum()
@@ -382,32 +514,69 @@ def _eb_terms(omega: np.ndarray, B: np.ndarray, n: np.ndarray, H: np.ndarray, te
     Binv = _chol_inverse(LB)
     W = _sandwich(Fh, Binv)  # Fh B^-1 Fh + I: the I is removed below
     W[np.diag_indices_from(W)] -= 1.0
-    dv = 0.5 * (np.einsum("p,jpq,q->j", a, B, a) - np.tensordot(B, W, axes=([1, 2], [0, 1])))
+    dv = 0.5 * np.array([p.quad(a) - p.inner(W) for p in B])
     dprior = -v / (2 * scale_prior**2) + 0.5  # d/domega of -s^2/(2 sp^2) + omega/2
-    return J, dv * v + dprior, h, a
+    drho = 0.0
+    if dB is not None:
+        J -= log_rho**2 / (2 * ANISOTROPY_PRIOR_SD**2)
+        drho = (0.5 * sum(float(vj) * (p.quad(a) - p.inner(W)) for vj, p in zip(v, dB, strict=True))
+                - log_rho / ANISOTROPY_PRIOR_SD**2)
+    return J, dv * v + dprior, drho, h, a
 
 
-def empirical_bayes(B: np.ndarray, n: np.ndarray, H: np.ndarray, temper: float,
-                    scale_prior: float, maxiter: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """MAP log-variances of :func:`_eb_terms` by L-BFGS-B; returns (scales, approximate sd of
-    each log-scale from L-BFGS's inverse-Hessian estimate, for reporting only, mode h*)."""
-    cache: dict[bytes, tuple[float, np.ndarray, np.ndarray, np.ndarray]] = {}
+Patterns = Callable[[float], tuple[list[Pattern], list[Pattern]]]
+
+
+def empirical_bayes(B: list[Pattern] | Patterns, n: np.ndarray, H: np.ndarray, temper: float,
+                    scale_prior: float, maxiter: int, scales: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """MAP log-variances of :func:`_eb_terms` by L-BFGS-B.
+
+    ``B``: the visited patterns (:func:`visited_patterns`) at a fixed anisotropy, or a function
+    ``log rho -> (patterns, their derivatives in log rho)`` to choose the anisotropy too
+    (:func:`visited_patterns` of :func:`base_blocks`).  ``scales`` given: only the
+    anisotropy is chosen.  Returns (scales, approximate sd of each log-scale from L-BFGS's
+    inverse-Hessian estimate, for reporting only, mode h*, anisotropy, approximate sd of
+    its logarithm); the anisotropy is 1 and its sd NaN when it is fixed.
+    """
+    free_rho = callable(B)
+    fixed: np.ndarray | None = None if scales is None else 2 * np.log(np.asarray(scales))
+    cache: dict[bytes, tuple[float, np.ndarray, float, np.ndarray, np.ndarray]] = {}
+    n_omega = 0 if fixed is not None else len(B(0.0)[0] if callable(B) else B)
     state: dict[str, np.ndarray | None] = {"h": None}
 
-    def fg(omega: np.ndarray) -> tuple[float, np.ndarray]:
-        key = omega.tobytes()
-        if key not in cache:
-            cache[key] = _eb_terms(omega, B, n, H, temper, scale_prior, state["h"])
-            state["h"] = cache[key][2]
-        J, g = cache[key][:2]
-        return -J, -g
+    def split(x: np.ndarray) -> tuple[np.ndarray, float]:
+        if fixed is not None:
+            return fixed, float(x[0])
+        return (x[:-1], float(x[-1])) if free_rho else (x, 0.0)
 
-    omega0 = np.zeros(B.shape[0])  # every scale at the prior sd 1 (a start, not a result)
+    def fg(x: np.ndarray) -> tuple[float, np.ndarray]:
+        key = x.tobytes()
+        if key not in cache:
+            omega, log_rho = split(x)
+            if callable(B):
+                Bx, dB = B(log_rho)
+                cache[key] = _eb_terms(omega, Bx, n, H, temper, scale_prior, state["h"],
+                                       dB, log_rho)
+                del Bx, dB
+            else:
+                cache[key] = _eb_terms(omega, B, n, H, temper, scale_prior, state["h"])
+            state["h"] = cache[key][3]
+        J, g, drho = cache[key][:3]
+        if fixed is not None:
+            return -J, -np.array([drho])
+        return -J, -(np.append(g, drho) if free_rho else g)
+
+    # every scale at the prior sd 1 and the anisotropy at 1 (a start, not a result)
+    x0 = np.zeros(n_omega + (1 if free_rho else 0))
+    bounds = [(2 * np.log(1e-3), 2 * np.log(30.0))] * n_omega
+    if free_rho:
+        bounds.append((-np.log(ANISOTROPY_MAX), np.log(ANISOTROPY_MAX)))
     # With every variable bounded, L-BFGS-B's first step is the whole gradient (lnsrlb:
     # stp = 1 when "boxed"), which throws the log-variances to their bounds, where the
     # inner Newton needs its 100 iterations; dividing J by its gradient's norm at the start
     # makes that first step one unit of log-variance (gtol is scaled to match).
-    scale = max(1.0, float(np.linalg.norm(fg(omega0)[1])))
+    scale = max(1.0, float(np.linalg.norm(fg(x0)[1])))
     # The gradient ignores the third derivative, so near the optimum the line searches stall
     # on gains of a few hundredths of a nat; stop when EB_PATIENCE iterations in a row gained
     # less than EB_FTOL nats (a relative ftol on |J| ~ 1e5 would stop far too early).
@@ -418,15 +587,21 @@ def empirical_bayes(B: np.ndarray, n: np.ndarray, H: np.ndarray, temper: float,
         if len(seen) > EB_PATIENCE and seen[-1 - EB_PATIENCE] - seen[-1] < EB_FTOL:
             raise StopIteration
 
-    res = optimize.minimize(lambda w: tuple(x / scale for x in fg(w)), omega0, jac=True,
-                            method="L-BFGS-B", callback=stalled,
-                            bounds=[(2 * np.log(1e-3), 2 * np.log(30.0))] * B.shape[0],
+    res = optimize.minimize(lambda w: tuple(x / scale for x in fg(w)), x0, jac=True,
+                            method="L-BFGS-B", callback=stalled, bounds=bounds,
                             options={"maxiter": maxiter, "gtol": 0.5 / scale, "ftol": 1e-12,
                                      "maxls": 5})
     fg(res.x)
-    h = cache[res.x.tobytes()][2]
-    sd = 0.5 * np.sqrt(np.clip(np.diag(res.hess_inv.todense()) / scale, 0.0, None))
-    return np.exp(res.x / 2), sd, h
+    h = cache[res.x.tobytes()][3]
+    var = np.diag(res.hess_inv.todense()) / scale
+    sd = np.sqrt(np.clip(var, 0.0, None))
+    omega, log_rho = split(res.x)
+    if fixed is not None:
+        return np.exp(omega / 2), np.full(omega.size, np.nan), h, float(np.exp(log_rho)), \
+            float(sd[0])
+    rho_sd = float(sd[-1]) if free_rho else float("nan")
+    return (np.exp(omega / 2), 0.5 * sd[:n_omega], h, float(np.exp(log_rho)) if free_rho
+            else 1.0, rho_sd)
 
 
 # ------------------------------------------------------------------------------------------
@@ -488,10 +663,15 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
     if options.scales == "sample":
         return _prepare_sampled(N, n_traj, mdp, options)
     ordered = options.action_prior == "ordered"
-    blocks = base_blocks(T, float(mdp.gamma), ss.n_gap, ss.n_relvel, options.ridge,
-                         np.asarray(ss.action_center(np.arange(A)), dtype=np.float64)
-                         if ordered else None, ordered)
-    names = scale_names(blocks["Eeta"].shape[0])
+    centres = (np.asarray(ss.action_center(np.arange(A)), dtype=np.float64) if ordered
+               else None)
+
+    def blocks_at(rho: float, derivative: bool = False) -> dict[str, np.ndarray]:
+        return base_blocks(T, float(mdp.gamma), ss.n_gap, ss.n_relvel, options.ridge,
+                           centres, ordered, rho, derivative)
+
+    n_eta = 1 if not ordered else K
+    names = scale_names(n_eta)
     if options.scale_values is not None and len(options.scale_values) != len(names):
         # only the ordered prior's count depends on A (the options record checked the six)
         _fail(f"scale_values: {len(options.scale_values)} numbers, this model has "
@@ -499,31 +679,44 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
               "has 6)")
     vis_m, vis_s = np.nonzero(N.sum(axis=2) > 0)
     n = N[vis_m, vis_s]
-    # indices of the visited cells' h in y's h part, and the variance patterns over them (two per scale pair)
     si = (vis_s[:, None] * K + np.arange(K)).ravel()
     mi = np.repeat(vis_m, K)
-    same = (mi[:, None] == mi[None, :]).astype(np.float64)
-    parts: list[np.ndarray] = []
-    for X in (blocks["KhhV"][np.ix_(si, si)],
-              *(eta_block(blocks, j, si) for j in range(blocks["Eeta"].shape[0])),
-              blocks["Kk"][np.ix_(si, si)]):
-        parts += [X, X * same]
-    B = np.stack(parts)
-    del parts
-    H = blocks["H"]
+    H = action_basis(np.arange(A, dtype=np.float64) if centres is None else centres, ordered)
     # values off (smooth_bc): sigma_V = tau_V = 0, V's two variance patterns drop out
     first = 0 if options.values else 2
-    B = B[first:]
-    if options.scale_values is not None:
-        scales = np.asarray(options.scale_values, dtype=np.float64)[first:]
+    given = (None if options.scale_values is None
+             else np.asarray(options.scale_values, dtype=np.float64)[first:])
+    rho, rho_sd = (1.0 if options.anisotropy is None else float(options.anisotropy)), np.nan
+    if options.anisotropy is None:  # empirical Bayes chooses it (with the scales, or alone)
+        memo: dict[float, tuple[list[Pattern], list[Pattern]]] = {}
+
+        def patterns(log_rho: float) -> tuple[list[Pattern], list[Pattern]]:
+            if log_rho not in memo:
+                memo.clear()  # one pair at a time: V's are two dense (C K)^2 each
+                r = float(np.exp(log_rho))
+                memo[log_rho] = (visited_patterns(blocks_at(r), vis_m, vis_s, options.values),
+                                 visited_patterns(blocks_at(r, True), vis_m, vis_s,
+                                                  options.values))
+            return memo[log_rho]
+
+        scales, scales_sd, hstar, rho, rho_sd = empirical_bayes(
+            patterns, n, H, options.power, options.scale_prior, options.eb_maxiter, given)
+        memo.clear()
+        if given is not None:
+            scales = given
+    B = visited_patterns(blocks_at(rho), vis_m, vis_s, options.values)
+    if given is not None and options.anisotropy is not None:
+        scales = given
         scales_sd = np.full(scales.size, np.nan)
-        hstar = posterior_mode(n, H, np.tensordot(scales**2, B, axes=1), options.power)[0]
-    else:
-        scales, scales_sd, hstar = empirical_bayes(B, n, H, options.power, options.scale_prior,
-                                                   options.eb_maxiter)
+        hstar = posterior_mode(n, H, pattern_sum(B, scales**2, si.size, K), options.power)[0]
+    elif options.anisotropy is not None:
+        scales, scales_sd, hstar, _, _ = empirical_bayes(B, n, H, options.power,
+                                                         options.scale_prior,
+                                                         options.eb_maxiter)
+    blocks = blocks_at(rho)
     scales = np.concatenate([np.zeros(first), scales])
     scales_sd = np.concatenate([np.full(first, np.nan), scales_sd])
-    Sig = np.tensordot(scales[first:] ** 2, B, axes=1)
+    Sig = pattern_sum(B, scales[first:] ** 2, si.size, K)
     del B
     Q = sla.cho_solve((_chol(Sig), True), np.eye(si.size))
     Q = 0.5 * (Q + Q.T)
@@ -537,7 +730,8 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
            "vis_m": vis_m, "vis_s": vis_s, "n": n, "vis": vis,
            "scales": scales, "scales_sd": scales_sd, "hstar": hstar, "M_white": M_white,
            "g": Q @ hstar, "Ftemp": Ft, "ll_star": np.float64(options.power * ll),
-           "quad_star": np.float64(0.5 * hstar @ Q @ hstar)}
+           "quad_star": np.float64(0.5 * hstar @ Q @ hstar),
+           "anisotropy": np.float64(rho), "anisotropy_log_sd": np.float64(rho_sd)}
     out.update({k: v for k, v in blocks.items()})
     return out
 
@@ -586,7 +780,7 @@ def _prepare_sampled(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: Struc
     from mergeirl.solve import as_sparse
 
     ss = mdp.statespace
-    lam, U = np.linalg.eigh(rw1_structure(ss.n_gap, ss.n_relvel)
+    lam, U = np.linalg.eigh(rw1_structure(ss.n_gap, ss.n_relvel, options.anisotropy or 1.0)
                             + options.ridge * np.eye(N.shape[1]))
     sp = as_sparse(np.asarray(mdp.T, dtype=np.float64))
     vis_m, vis_s = np.nonzero(N.sum(axis=2) > 0)
@@ -777,6 +971,12 @@ def fit(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions 
         "values": dict(zip(names, scales.tolist(), strict=True)),
         "log_sd": {k: (float(v) if np.isfinite(v) else None)
                    for k, v in zip(names, sd.tolist(), strict=True)}}}
+    rho = float(data.get("anisotropy", opts.anisotropy or 1.0))
+    rho_sd = float(data.get("anisotropy_log_sd", np.nan))
+    extra["scales"]["anisotropy"] = {
+        "value": rho, "log_sd": rho_sd if np.isfinite(rho_sd) else None,
+        "how": "empirical Bayes" if opts.anisotropy is None and opts.scales == "fixed"
+        else "given"}
     settings = {"model": "structured", "seed": int(seed), **opts.to_dict()}
     return sampler_result("structured", draws, np.asarray(N, dtype=np.float64),
                           settings=settings, extra=extra)

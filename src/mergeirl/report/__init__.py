@@ -476,9 +476,15 @@ def _scales(summary: dict[str, Any]) -> str:
     rows = []
     if isinstance(scales, dict):
         sd = scales.get("log_sd") or {}
+        how = str(scales.get("how", "empirical Bayes (fixed)"))
         for name, value in (scales.get("values") or {}).items():
-            rows.append((name, f"{value:.4g}", "empirical Bayes (fixed)",
+            rows.append((name, f"{value:.4g}", how,
                          f"{sd[name]:.3g}" if name in sd and sd[name] is not None else "-"))
+        rho = scales.get("anisotropy")
+        if isinstance(rho, dict) and rho.get("value") is not None:
+            rows.append(("anisotropy (gap / relvel)", f"{rho['value']:.4g}",
+                         str(rho.get("how", "")),
+                         f"{rho['log_sd']:.3g}" if rho.get("log_sd") is not None else "-"))
     for name, d in diag.items():
         rows.append((name, ", ".join(f"{v:.4g}" for v in d.get("mean", [])), "posterior mean",
                      ", ".join(f"{v:.3g}" for v in d.get("rhat", []))))
@@ -490,4 +496,5 @@ def _scales(summary: dict[str, Any]) -> str:
                      "in one number); a large sigma_eta against sigma_V: the choices are "
                      "explained without looking ahead; sigma_eta_d, tau_eta_d (the ordered "
                      "action prior): the action preferences' polynomial of degree d in the "
-                     "acceleration, small where the preference is smooth."))
+                     "acceleration, small where the preference is smooth; anisotropy: how many "
+                     "times more neighbouring cells along gap agree than along relvel."))
