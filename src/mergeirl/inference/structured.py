@@ -163,8 +163,6 @@ def rw1_structure(n_gap: int, n_relvel: int, anisotropy: float = 1.0) -> np.ndar
     for neighbours (Rue & Held 2005, Eq 3.30).
     """
     Rg, Rv = rw1_parts(n_gap, n_relvel)
-    if anisotropy == 1.0:
-        return Rg + Rv
     w = float(np.sqrt(anisotropy))
     return w * Rg + Rv / w
 
@@ -222,8 +220,7 @@ def grid_covariance(n_gap: int, n_relvel: int, ridge: float, anisotropy: float =
     rho^(-1/2) R_relvel) / 2``."""
     Rg, Rv = rw1_parts(n_gap, n_relvel)
     w = float(np.sqrt(anisotropy))
-    R = Rg + Rv if anisotropy == 1.0 else w * Rg + Rv / w
-    Sig = np.linalg.inv(R + ridge * np.eye(R.shape[0]))
+    Sig = np.linalg.inv(w * Rg + Rv / w + ridge * np.eye(Rg.shape[0]))
     Sig = 0.5 * (Sig + Sig.T)
     dSig = -Sig @ (0.5 * (w * Rg - Rv / w)) @ Sig
     return Sig, 0.5 * (dSig + dSig.T)
@@ -704,7 +701,8 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
         memo.clear()
         if given is not None:
             scales = given
-    B = visited_patterns(blocks_at(rho), vis_m, vis_s, options.values)
+    blocks = blocks_at(rho)
+    B = visited_patterns(blocks, vis_m, vis_s, options.values)
     if given is not None and options.anisotropy is not None:
         scales = given
         scales_sd = np.full(scales.size, np.nan)
@@ -713,7 +711,6 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
         scales, scales_sd, hstar, _, _ = empirical_bayes(B, n, H, options.power,
                                                          options.scale_prior,
                                                          options.eb_maxiter)
-    blocks = blocks_at(rho)
     scales = np.concatenate([np.zeros(first), scales])
     scales_sd = np.concatenate([np.full(first, np.nan), scales_sd])
     Sig = pattern_sum(B, scales[first:] ** 2, si.size, K)
