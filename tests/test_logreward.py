@@ -96,3 +96,22 @@ def test_both_charts_fit_and_are_reproducible(chart):
                                                     "logits": "nuts-policy-logits"}[chart]
     with pytest.raises(Exception, match="chart"):
         mcmc.fit(N, np.array([50, 50]), mdp, chart="polar", progress=False)
+
+
+@pytest.mark.parametrize("weight", [None, np.array([0.02, 0.5])])
+def test_compiled_likelihood_equals_the_numpy_reference(weight):
+    """likelihood_kernel (policy iteration's own factors for the adjoint) against the plain
+    numpy code (dense T^T G_Q, a banded solve), at points across the prior's range."""
+    mdp = tiny_mdp()
+    N, _ = tiny_counts(mdp)
+    t = _target(N, mdp, weight)
+    rng = np.random.default_rng(5)
+    for scale in (0.1, 1.0, 4.0):
+        x = _point(t, rng)
+        L, _, _, log_c = t.layout.split(x)
+        rho, c = t.rewards(scale * L), np.exp(log_c)
+        ll, d_rho, d_c = t.likelihood(rho, c)
+        ll0, d_rho0, d_c0 = t.likelihood_reference(rho, c)
+        assert ll == pytest.approx(ll0, rel=1e-12)
+        np.testing.assert_allclose(d_rho, d_rho0, rtol=1e-10, atol=1e-10 * np.abs(d_rho0).max())
+        np.testing.assert_allclose(d_c, d_c0, rtol=1e-10, atol=1e-12)

@@ -150,3 +150,27 @@ def test_softmax_policy_is_stable_for_large_c() -> None:
         assert np.all(np.isfinite(p)) and abs(p.sum() - 1) < 1e-12
     assert solve.softmax_policy(Q, 1e4)[0, 3] == pytest.approx(1.0)
     assert np.argmax(solve.softmax_policy(Q, 20.0)) == 3
+
+
+@pytest.mark.parametrize("which", ["thesis", "band"])
+def test_transposed_lu_solve_solves_the_transposed_policy_system(which: str, T_thesis: np.ndarray,
+                                                                 T_band: np.ndarray) -> None:
+    """lu_solve_t with lu_factor's packed factors of I - gamma P_pi solves (I - gamma P_pi)^T x
+    = b, the adjoint system of the thesis chart's gradient, for random policies."""
+    T = T_thesis if which == "thesis" else T_band
+    Tc = solve.as_sparse(T)
+    tk = Tc.kernel_args()
+    S, A = Tc.n_states, Tc.n_actions
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        pol = rng.integers(0, A, size=S)
+        lu = np.zeros(Tc.lu_nnz)
+        for s in range(S):
+            lu[Tc.diag[s]] += 1.0
+            np.subtract.at(lu, Tc.ent[s, pol[s]], GAMMA * Tc.prob[s, pol[s]])
+        solve.lu_factor(tk, lu)
+        b = rng.normal(size=S)
+        x = np.empty(S)
+        solve.lu_solve_t(tk, lu, b.copy(), x)
+        P = T[np.arange(S), pol]
+        np.testing.assert_allclose((np.eye(S) - GAMMA * P).T @ x, b, atol=1e-10)

@@ -538,3 +538,19 @@ def test_given_scales_with_the_anisotropy_left_to_empirical_bayes():
     fixed = st.prepare(N, np.ones(2), mdp, options("ordered", anisotropy=2.5))
     assert fixed["anisotropy"] == 2.5 and np.isnan(fixed["anisotropy_log_sd"])
     np.testing.assert_allclose(fixed["Sig"], st.grid_covariance(3, 3, 0.01, 2.5)[0])
+
+
+@pytest.mark.parametrize("n_blocks", [1, 3, 8, 40])
+def test_the_blocked_whitening_product_is_the_dense_one(n_blocks):
+    """upper_matvec over upper_row_blocks equals M @ z for an upper-triangular M (the zero
+    blocks it leaves out are exact zeros), with more blocks than rows too."""
+    import jax.numpy as jnp
+
+    st.nuts.jax_cpu()
+    rng = np.random.default_rng(0)
+    for n in (1, 7, 33):
+        M = np.triu(rng.normal(size=(n, n)))
+        z = rng.normal(size=n)
+        got = np.asarray(st.upper_matvec(
+            st.upper_row_blocks(M, n_blocks, jnp.float64), jnp.asarray(z)))
+        np.testing.assert_allclose(got, M @ z, rtol=1e-12, atol=1e-12)

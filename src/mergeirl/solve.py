@@ -282,6 +282,26 @@ def lu_solve(tk, lu, b, x):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, nogil=True)
+def lu_solve_t(tk, lu, b, x):  # type: ignore[no-untyped-def]
+    """Solve the transposed system ``(L U)^T x = b`` with the factors of :func:`lu_factor`
+    (``U^T y = b`` forward, then ``L^T x = y`` backward); ``b`` is overwritten."""
+    diag, k_ptr, l_pos, l_row, u_ptr, u_pos, u_col = (tk[4], tk[5], tk[6], tk[7], tk[8], tk[9],
+                                                     tk[10])
+    S = diag.shape[0]
+    for k in range(S):  # row k of U^T is U's column k: U's row k feeds the later rows
+        yk = b[k] / lu[diag[k]]
+        b[k] = yk
+        if yk != 0.0:
+            for q in range(u_ptr[k], u_ptr[k + 1]):
+                b[u_col[q]] -= lu[u_pos[q]] * yk
+    for k in range(S - 1, -1, -1):  # L^T is unit upper triangular; L's column k is its row k
+        acc = b[k]
+        for t in range(k_ptr[k], k_ptr[k + 1]):
+            acc -= lu[l_pos[t]] * x[l_row[t]]
+        x[k] = acc
+
+
+@nb.njit(cache=True, nogil=True)
 def mean_factor(tk, gamma, lu_bar):  # type: ignore[no-untyped-def]
     """LU of ``I - gamma Pbar`` with ``Pbar = mean_a T(., a, .)`` (the initial guess's model)."""
     prob, ent, diag = tk[1], tk[3], tk[4]

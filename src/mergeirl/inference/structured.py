@@ -844,6 +844,32 @@ def _build_sampled(data: dict[str, np.ndarray], options: StructuredOptions) -> D
     return Density(potential=potential, init=init, derive=derive, scale_names=SCALE_NAMES)
 
 
+#: row blocks of the whitening product in :func:`build`.  ``L^-T`` is upper triangular: in
+#: row blocks the zero blocks below the diagonal are skipped (measured on the demo's 1,644
+#: dimensions: the potential's value and gradient 0.48 ms dense, 0.30 ms in 8 blocks; the
+#: sampler's wall time hardly moves, its CPU time drops by about a third, which is what
+#: matters when two fits share the 2 cores)
+WHITEN_BLOCKS = 8
+
+
+def upper_row_blocks(M: np.ndarray, n_blocks: int, dtype: Any) -> list[tuple[int, Any]]:
+    """``[(r0, M[r0:r1, r0:]), ...]``: ``n_blocks`` row blocks of the upper-triangular ``M``
+    from their diagonal block on (as JAX arrays of ``dtype``), for :func:`upper_matvec`."""
+    import jax.numpy as jnp
+
+    edges = np.linspace(0, M.shape[0], max(1, min(n_blocks, M.shape[0])) + 1).astype(int)
+    return [(int(r0), jnp.asarray(M[r0:r1, r0:], dtype=dtype))
+            for r0, r1 in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def upper_matvec(blocks: list[tuple[int, Any]], z: Any) -> Any:
+    """``M @ z`` for the upper-triangular ``M`` held as :func:`upper_row_blocks` (the same
+    products as the dense one, the zeros left out)."""
+    import jax.numpy as jnp
+
+    return jnp.concatenate([B @ z[r0:] for r0, B in blocks])
+
+
 def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
     """The density NUTS samples (in Laplace-whitened coordinates ``z``), a seeded start, and
     ``derive``, which maps draws of z to policies, rewards, values and the log-likelihood."""
@@ -858,7 +884,7 @@ def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
     n = jnp.asarray(data["n"])
     Hj = jnp.asarray(data["H"])
     wdt = jnp.float32 if options.whiten_dtype == "float32" else jnp.float64
-    Mw = jnp.asarray(data["M_white"], dtype=wdt)
+    Mw = upper_row_blocks(data["M_white"], WHITEN_BLOCKS, wdt)
     hstar = jnp.asarray(data["hstar"])
     g = jnp.asarray(data["g"])
     Ft = jnp.asarray(data["Ftemp"])
@@ -873,7 +899,7 @@ def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
         because ``d^T (tF + Q) d = |z|^2``.
         """
         z = params["z"]
-        d = (Mw @ z.astype(wdt)).astype(jnp.float64)
+        d = upper_matvec(Mw, z.astype(wdt)).astype(jnp.float64)
         hc = (hstar + d).reshape(C, K)
         logits = hc @ Hj.T
         logp = logits - jax.nn.logsumexp(logits, axis=1, keepdims=True)

@@ -18,7 +18,8 @@ is exact wherever the greedy policy is unique:
     dL/dQ = G_Q = c (N - N_s pi),   dL/dc = sum (N - N_s pi) Q,
     dL/drho[s, a] = G_Q[s, a] + gamma u[s] 1{a = greedy(s)},   (I - gamma P_g)^T u = T^T G_Q,
 
-(one banded solve per task; T reaches only nearby states), then through ``rho =
+(one sparse solve per task with the transposed LU factors that policy iteration has
+just computed for the greedy policy; :func:`likelihood_kernel`), then through ``rho =
 softmax(L)`` per row.  Nothing here is an approximation of the thesis's model: the target
 is its posterior in other coordinates.  ``divide=True`` divides each task's
 log-likelihood by its number of trajectories, as the thesis does.
@@ -34,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numba as nb
 import numpy as np
 from scipy.linalg import solve_banded
 from scipy.special import digamma, gammaln
@@ -46,7 +48,76 @@ from mergeirl.inference.thesis.model import (
     log_softmax,
     smoothed_empirical,
 )
-from mergeirl.solve import as_sparse, solve_exact_batch
+from mergeirl.solve import (
+    INIT_SWEEPS,
+    MAX_PI_ITER,
+    as_sparse,
+    lu_solve_t,
+    mean_factor,
+    policy_iteration_kernel,
+    solve_exact_batch,
+)
+
+
+@nb.njit(cache=True, nogil=True)
+def likelihood_kernel(tk, rho, c, N, Ns, weight, gamma, lu_nnz, sweeps):  # type: ignore[no-untyped-def]
+    """``(loglik, d/d rho, d/dc, ok)`` of :meth:`Target.likelihood`, compiled: per task,
+    policy iteration (:func:`mergeirl.solve.policy_iteration_kernel`) leaves the LU factors
+    of ``I - gamma P_g`` for the greedy policy g, and the adjoint ``(I - gamma P_g)^T u =
+    T^T G_Q`` is one transposed solve with them.  ``ok`` is False where policy iteration did
+    not converge."""
+    M, S, A = rho.shape
+    nxt, prob = tk[0], tk[1]
+    K = nxt.shape[2]
+    d_rho = np.empty((M, S, A))
+    d_c = np.empty(M)
+    lu_bar = np.empty(lu_nnz)
+    mean_factor(tk, gamma, lu_bar)
+    Q = np.empty((S, A))
+    V = np.empty(S)
+    cont = np.empty((S, A))
+    lu = np.empty(lu_nnz)
+    rhs = np.empty(S)
+    pol = np.empty(S, dtype=np.int64)
+    w = np.empty(S)
+    u = np.empty(S)
+    z = np.empty(A)
+    loglik = 0.0
+    for m in range(M):
+        if policy_iteration_kernel(tk, rho[m], gamma, lu_bar, sweeps, Q, V, cont, lu, rhs,
+                                   pol) < 0:
+            return 0.0, d_rho, d_c, False
+        cm = c[m]
+        wm = weight[m]
+        ll_m = 0.0
+        dc_m = 0.0
+        w[:] = 0.0
+        for s in range(S):
+            zmax = -np.inf
+            for a in range(A):
+                z[a] = cm * Q[s, a]
+                if z[a] > zmax:
+                    zmax = z[a]
+            tot = 0.0
+            for a in range(A):
+                z[a] -= zmax
+                tot += np.exp(z[a])
+            lse = np.log(tot)
+            for a in range(A):
+                logpi = z[a] - lse
+                r = wm * (N[m, s, a] - Ns[m, s] * np.exp(logpi))
+                ll_m += N[m, s, a] * logpi
+                dc_m += r * Q[s, a]
+                g = cm * r
+                d_rho[m, s, a] = g
+                for k in range(K):  # w = T^T G_Q (padding slots carry probability 0)
+                    w[nxt[s, a, k]] += prob[s, a, k] * g
+        lu_solve_t(tk, lu, w, u)
+        for s in range(S):
+            d_rho[m, s, pol[s]] += gamma * u[s]
+        loglik += wm * ll_m
+        d_c[m] = dc_m
+    return loglik, d_rho, d_c, True
 
 
 @dataclass(frozen=True)
@@ -121,8 +192,9 @@ class Target:
         ab[b] += 1.0
         return ab
 
-    def _adjoint(self, pol: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """u with ``(I - gamma P_pol)^T u = w`` (banded solve)."""
+    def adjoint(self, pol: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """u with ``(I - gamma P_pol)^T u = w`` (banded solve; the plain reference of what
+        :func:`likelihood_kernel` does with policy iteration's factors)."""
         rows = np.arange(self.layout.S)
         ab = self.banded(self.Ts.nxt[rows, pol], self.Ts.prob[rows, pol], transpose=True)
         return solve_banded((self.band, self.band), ab, w, check_finite=False)
@@ -130,7 +202,20 @@ class Target:
     # -- the density ------------------------------------------------------------------------
     def likelihood(self, rho: np.ndarray, c: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``(log-likelihood, d/d rho (M, S, A), d/dc (M,))`` of rewards ``rho`` and ``c``
-        (module doc): the only place the Bellman equation enters the density."""
+        (module doc): the only place the Bellman equation enters the density (compiled,
+        :func:`likelihood_kernel`; :meth:`likelihood_reference` is the same in numpy)."""
+        loglik, d_rho, d_c, ok = likelihood_kernel(
+            self.Ts.kernel_args(), np.ascontiguousarray(rho, dtype=np.float64),
+            np.ascontiguousarray(c, dtype=np.float64), self.N, self.Ns[..., 0], self.weight,
+            self.gamma, self.Ts.lu_nnz, INIT_SWEEPS)
+        if not ok:
+            raise RuntimeError(f"policy iteration did not converge in {MAX_PI_ITER} evaluations")
+        return float(loglik), d_rho, d_c
+
+    def likelihood_reference(self, rho: np.ndarray, c: np.ndarray
+                             ) -> tuple[float, np.ndarray, np.ndarray]:
+        """:meth:`likelihood` in plain numpy (dense ``T^T G_Q``, a banded adjoint solve): the
+        reference the compiled kernel is tested against."""
         Q, pol = self.solve(rho)
         logpi = log_policy(Q, c)
         resid = self.weight[:, None, None] * (self.N - self.Ns * np.exp(logpi))
@@ -140,7 +225,7 @@ class Target:
         S = self.layout.S
         for m in range(self.layout.M):
             w = GQ[m].reshape(-1) @ self.T_flat  # T^T G_Q
-            d_rho[m, np.arange(S), pol[m]] += self.gamma * self._adjoint(pol[m], w)
+            d_rho[m, np.arange(S), pol[m]] += self.gamma * self.adjoint(pol[m], w)
         return loglik, d_rho, np.sum(resid * Q, axis=(1, 2))
 
     def value_and_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
