@@ -402,7 +402,9 @@ def policy_iteration_kernel(tk, R, gamma, lu_bar, sweeps, Q, V, cont, lu, rhs, p
     return -1
 
 
-@nb.njit(cache=True, nogil=True, parallel=True)
+# serial: every caller solves a handful of rewards (a run's tasks, one posterior draw's), where
+# numba's parallel loop gained nothing and cost 5 s of compilation on a fresh install
+@nb.njit(cache=True, nogil=True)
 def _q_exact_batch(tk, R, gamma, lu_nnz, sweeps):  # type: ignore[no-untyped-def]
     B, S, A = R.shape
     Q = np.empty((B, S, A))
@@ -411,7 +413,7 @@ def _q_exact_batch(tk, R, gamma, lu_nnz, sweeps):  # type: ignore[no-untyped-def
     its = np.empty(B, dtype=np.int64)
     lu_bar = np.empty(lu_nnz)
     mean_factor(tk, gamma, lu_bar)
-    for b in nb.prange(B):
+    for b in range(B):
         cont = np.empty((S, A))
         lu = np.empty(lu_nnz)
         rhs = np.empty(S)
@@ -485,7 +487,7 @@ def solve_exact_batch(T: np.ndarray | SparseT, R: np.ndarray, gamma: float = 0.9
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Optimal (V, Q, greedy policy, policy evaluations) for a batch of rewards (B, S, A).
 
-    Compiled, parallel over B (numba prange).  Exact up to round-off (policy iteration).
+    Compiled (one reward after another).  Exact up to round-off (policy iteration).
     """
     Tc = as_sparse(T)
     R = _check_reward(R, Tc, batched=True)
