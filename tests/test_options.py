@@ -152,3 +152,14 @@ def test_run_with_a_bad_config_leaves_no_config_toml(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "infer.mcmc.warmup" in err and str(bad) in err
     assert not (run / "config.toml").exists()
+
+
+def test_the_whitened_structured_chart_samples_with_the_identity_mass_matrix():
+    """scales = "fixed" is Laplace-whitened (posterior close to N(0, I)): no mass adaptation;
+    the unwhitened scales = "sample" chart and the thesis's charts keep numpyro's diagonal."""
+    from mergeirl.inference.options import MCMCOptions, StructuredOptions
+
+    assert StructuredOptions().nuts_settings().adapt_mass is False
+    assert StructuredOptions(scales="sample", action_prior="exchangeable"
+                             ).nuts_settings().adapt_mass is True
+    assert MCMCOptions().nuts_settings().adapt_mass is True

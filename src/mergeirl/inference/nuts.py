@@ -61,6 +61,9 @@ class NUTSSettings:
     max_tree_depth: int = 5
     target_accept: float = 0.8
     dense_mass: bool = False
+    # False: the identity mass matrix, for densities already whitened (a diagonal estimated
+    # in numpyro's one 25-draw window of a 150-draw warm-up only adds noise to it)
+    adapt_mass: bool = True
 
 
 @dataclass(frozen=True)
@@ -178,7 +181,8 @@ def _chains(build: Callable[[Any, Any], Density], data: Any, options: Any, chain
 
     density = build(data, options)
     kernel = NUTS(potential_fn=density.potential, max_tree_depth=settings.max_tree_depth,
-                  target_accept_prob=settings.target_accept, dense_mass=settings.dense_mass)
+                  target_accept_prob=settings.target_accept, dense_mass=settings.dense_mass,
+                  adapt_mass_matrix=settings.adapt_mass)
     n = len(chains)
     mc = MCMC(kernel, num_warmup=settings.warmup, num_samples=settings.draws, num_chains=n,
               progress_bar=progress, chain_method="sequential")
