@@ -78,6 +78,10 @@ def test_comparison_blocks_follow_the_contract(run, monkeypatch):
     un = saved["unseen_cells"]
     assert un["cells_removed"] == round(0.1 * un["cells_visited"]) and un["heldout_frames"] > 0
     assert un["scores"]["bc"]["loglik"] < cv["scores"]["bc"]["loglik"]
+    # the scores' Monte Carlo error: sampled models have one, counting has none
+    mc = un["mcse"]
+    assert mc["scores"]["bc"] == 0.0 and mc["scores"]["structured"] > 0
+    assert mc["focus"]["bc"] == pytest.approx(mc["scores"]["structured"])
     # calibration: the sampled models' coverage and the structured model's LOO
     cal = saved["calibration"]
     assert cal["model"] == "structured" and cal["cells"] > 0

@@ -78,3 +78,28 @@ def test_vehicle_folds_are_balanced_and_seeded():
     assert sorted(np.bincount(f).tolist()) == [4, 4, 5, 5, 5]
     with pytest.raises(InputError, match="folds"):
         scoring.vehicle_folds(v[:3], 5, seed=0)
+
+
+def test_predictive_mcse_matches_the_spread_of_the_score_over_draw_sets():
+    """The delta-method MCSE of the posterior predictive's log score against the actual
+    spread of that score over 300 independent sets of 100 iid draws (2 chains x 50), with
+    wide per-cell draws (a prior-dominated, unseen cell's)."""
+    rng = np.random.default_rng(0)
+    M, S, A = 1, 6, 4
+    alpha = rng.uniform(0.5, 3.0, size=(M, S, A))
+    counts = rng.integers(0, 40, size=(M, S, A)).astype(float)
+    counts[0, 5] = 0.0  # a cell without frames counts for nothing
+    scores, mcses = [], []
+    for _ in range(300):
+        draws = rng.dirichlet(np.ones(A), size=(2, 50, M, S)) * 0.0
+        for s in range(S):
+            draws[:, :, 0, s] = rng.dirichlet(alpha[0, s], size=(2, 50))
+        pbar = draws.mean(axis=(0, 1))
+        scores.append(float((counts * np.log(pbar)).sum() / counts.sum()))
+        mcses.append(scoring.predictive_mcse(draws, counts))
+    assert np.mean(mcses) == pytest.approx(np.std(scores), rel=0.2)
+    same = np.broadcast_to(draws[:1, :1], draws.shape)
+    assert scoring.predictive_mcse(same, counts) == 0.0
+    assert np.isnan(scoring.predictive_mcse(draws, np.zeros_like(counts)))
+    with pytest.raises(ValueError, match="counts"):
+        scoring.predictive_mcse(draws[0], counts)

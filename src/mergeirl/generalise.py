@@ -264,7 +264,30 @@ def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
     table = scoring.score_table(per_vehicle(fits, scored, vehicles, truth), BASELINES)
     return {"cells_removed": int(k), "cells_visited": int(visited.size),
             "removed": [[int(c // S), int(c % S)] for c in removed],
-            "heldout_frames": int(len(scored)), "share": share, **table}
+            "heldout_frames": int(len(scored)), "share": share, **table,
+            "mcse": mcse_table(fits, scored, mdp, table.get("focus"))}
+
+
+def mcse_table(fits: dict[str, Fitted], frames: pd.DataFrame, mdp: MDP,
+               focus: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``{"scores": {MODEL: MCSE}, "focus": {OTHER: MCSE of the difference}}``: the Monte
+    Carlo standard error of each sampled model's score on ``frames``
+    (:func:`mergeirl.scoring.predictive_mcse`; 0 for a model without draws) and of the
+    focus model's paired differences (independent fits: the root sum of squares)."""
+    S, A = mdp.n_states, mdp.n_actions
+    out: dict[str, float] = {}
+    for name, f in fits.items():
+        if f.draws is None:
+            out[name] = 0.0
+            continue
+        counts, _ = task_counts(frames, f.bounds, S, A)
+        out[name] = scoring.predictive_mcse(f.draws, counts)
+    table: dict[str, Any] = {"scores": out}
+    if focus is not None and focus.get("model") in out:
+        m0 = out[focus["model"]]
+        table["focus"] = {name: float(np.hypot(m0, out[name])) for name in focus["vs"]
+                          if name in out}
+    return table
 
 
 def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str], *,

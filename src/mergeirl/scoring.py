@@ -58,6 +58,39 @@ def by_vehicle(policy: np.ndarray, frames: pd.DataFrame, bounds: Any,
     return ll, n
 
 
+def predictive_mcse(draws: np.ndarray, counts: np.ndarray) -> float:
+    """Monte Carlo standard error of the per-step log score of the posterior predictive
+    policy, estimated by the mean of ``draws`` (chains, draws, M, S, A), on frames with the
+    per-cell action counts ``counts`` (M, S, A).
+
+    Delta method: with ``pbar`` the draws' mean and ``F = sum counts``, ``sum counts log
+    pbar / F`` is to first order a constant plus the mean over draws of ``L_d = sum counts
+    p_d / pbar / F``, so its MCSE is ``sd(L) / sqrt(ESS(L))`` (bulk ESS of
+    :func:`mergeirl.inference.diagnostics.ess`; Vehtari et al. 2021).  It is what the
+    scores' standard errors over vehicles leave out: where the prior, not the data, sets a
+    cell's policy (unseen cells) the draws spread widely and a few hundred of them move the
+    score by several thousandths.  NaN without frames.
+    """
+    from mergeirl.inference.diagnostics import ess
+
+    d = np.asarray(draws, dtype=np.float64)
+    n = np.asarray(counts, dtype=np.float64)
+    if d.ndim != 5 or d.shape[2:] != n.shape:
+        raise ValueError(f"draws {d.shape} and counts {n.shape}: want (chains, draws) + "
+                         "the counts' shape")
+    F = n.sum()
+    if F <= 0:
+        return float("nan")
+    cells = n.sum(axis=-1) > 0  # only the cells with frames enter the score
+    dc = np.clip(d[:, :, cells], PROB_FLOOR, None)  # (chains, draws, cells, A)
+    pbar = dc.mean(axis=(0, 1))
+    L = np.einsum("cdka,ka->cd", dc, n[cells] / pbar) / F
+    if np.ptp(L) == 0:
+        return 0.0
+    e = float(ess(L[:, :, None])[0])
+    return float(np.sqrt(L.var(ddof=1) / max(e, 1.0)))
+
+
 def ratio_score(ll: np.ndarray, n: np.ndarray) -> dict[str, float]:
     """``{"loglik": sum l / sum n, "se": its standard error over vehicles}`` (module doc);
     vehicles with no frame count for nothing; NaN with no frame, se NaN with one vehicle."""
