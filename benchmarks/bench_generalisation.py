@@ -12,7 +12,9 @@ their paired standard errors, and the floors of issue 15 checked with the measur
 
 NUTS settings (``--chains``, ``--warmup``, ``--draws``) apply to every sampled fit: the
 posterior predictive needs the posterior mean and the draws, not the strict convergence
-of the run's main fit.
+of the run's main fit.  The unseen-cell floors divide each difference by the paired se
+over vehicles and the refits' Monte Carlo error together (``unseen_cells.mcse``);
+``z_vehicles_only`` is the vehicles' part alone.
 """
 
 from __future__ import annotations
@@ -111,8 +113,14 @@ def floors(runs: list[dict[str, Any]]) -> dict[str, Any]:
         fo = r["unseen_cells"]["focus"]["vs"]
         against = ["bc", "bc_pooled", "thesis"] + (["smooth_bc"] if r["truth"] == "planning"
                                                    else [])
-        z = {m: fo[m]["diff"] / fo[m]["se"] if fo[m]["se"] else None for m in against}
-        rows["unseen"].append({"run": tag, "z": z,
+        # the paired se is over held-out vehicles; in unseen cells the refits' Monte Carlo
+        # error is of the same size or larger (unseen_cells.mcse), so z uses both
+        mc = r["unseen_cells"].get("mcse", {}).get("focus", {})
+        se = {m: float(np.hypot(fo[m]["se"], mc.get(m, 0.0))) for m in against}
+        z = {m: fo[m]["diff"] / se[m] if se[m] else None for m in against}
+        z_vehicles = {m: fo[m]["diff"] / fo[m]["se"] if fo[m]["se"] else None for m in against}
+        rows["unseen"].append({"run": tag, "z": z, "z_vehicles_only": z_vehicles,
+                               "mcse": {m: mc.get(m) for m in against},
                                "pass": all(v is not None and v > 2 for v in z.values())})
         c, cb = r["calibration"], r["calibration_before"]
         rows["calibration"].append({
