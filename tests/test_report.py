@@ -140,3 +140,17 @@ def test_rank_entries_pick_the_worst_rhat():
     assert labels[0] == "section 5, state 5, action 5" and rhat[0] == max(rhat) > 1.3
     assert sub.shape == (4, 200, 6)
     assert _rank_entries({"policy_trace": trace[:1], "monitored": np.zeros((8, 3), int)}) is None
+
+
+def test_the_unseen_cells_table_shows_each_models_monte_carlo_error():
+    from mergeirl.report import _evaluation
+
+    ev = {"unseen_cells": {"cells_removed": 3, "cells_visited": 30, "heldout_frames": 400,
+                           "scores": {"structured": {"loglik": -1.2, "se": 0.01},
+                                      "bc": {"loglik": -1.9, "se": 0.0}},
+                           "mcse": {"scores": {"structured": 0.0023, "bc": 0.0}}}}
+    html = _evaluation(ev)
+    assert "Monte Carlo se" in html and "<td>0.0023</td>" in html
+    # an evaluation.json written before the MCSE existed still renders
+    del ev["unseen_cells"]["mcse"]
+    assert "<td>structured</td><td>-1.2</td>" in _evaluation(ev)

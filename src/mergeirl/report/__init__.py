@@ -426,8 +426,13 @@ def _evaluation(ev: dict[str, Any]) -> str:
         out += (f"<h3>Unseen cells ({H.fmt(unseen.get('cells_removed'))} of "
                 f"{H.fmt(unseen.get('cells_visited'))} visited cells removed from training; "
                 f"{H.fmt(unseen.get('heldout_frames'))} held-out frames)</h3>")
-        out += H.table(["model", "log-lik per step", "se"],
-                       [(k, v.get("loglik"), v.get("se")) for k, v in unseen["scores"].items()])
+        mcse = (unseen.get("mcse") or {}).get("scores") or {}
+        out += H.table(["model", "log-lik per step", "se", "Monte Carlo se"],
+                       [(k, v.get("loglik"), v.get("se"), mcse.get(k))
+                        for k, v in unseen["scores"].items()],
+                       caption="se over held-out vehicles; Monte Carlo se: of the posterior "
+                               "predictive's mean over the draws (0 for counting), which "
+                               "in cells the prior fills can exceed the vehicles' part")
     cal = ev.get("calibration")
     if isinstance(cal, dict) and cal.get("model"):
         rows = [(name, e.get("coverage_50"), e.get("coverage_90"), e.get("brake_coverage_90"),
