@@ -6,6 +6,7 @@ import json
 from types import SimpleNamespace
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from mergeirl import evaluate as ev
@@ -151,3 +152,23 @@ def test_nuts_overrides_keep_positive_entries_and_refuse_unknown_keys():
     # a likelihood-weighting entry takes none of them
     assert "chains" not in gen.irl_options("thesis_lw", {}, {"chains": 2})[2]
     assert gen.irl_options("smooth_bc", {}, {"chains": 2})[2] == {"values": False, "chains": 2}
+
+
+def test_monte_carlo_error_uses_the_draws_whose_mean_was_scored():
+    """A Rao-Blackwellised model's MCSE comes from ``mean_draws`` (the per-draw conditional
+    means whose average is the scored policy), not from its posterior draws."""
+    rng = np.random.default_rng(0)
+    M, S, A = 1, 4, 3
+    p = np.full((M, S, A), 1.0 / A)
+    noise = rng.gamma(20.0, size=(2, 50, M, S, A))
+    draws = p * noise / (p * noise).sum(-1, keepdims=True)
+    b = np.array([[0.0, 100.0]])
+    frames = pd.DataFrame({"y": np.full(30, 50.0), "state": rng.integers(0, S, 30),
+                           "action": rng.integers(0, A, 30), "vehicle": np.arange(30) % 5,
+                           "trajectory": np.arange(30) % 5})
+    mdp = SimpleNamespace(n_states=S, n_actions=A)
+    spread = gen.mcse_table({"m": gen.Fitted(p, b, draws)}, frames, mdp)["scores"]["m"]
+    assert spread > 0
+    flat = np.broadcast_to(p, draws.shape)  # every draw's conditional mean is the same
+    table = gen.mcse_table({"m": gen.Fitted(p, b, draws, mean_draws=flat)}, frames, mdp)
+    assert table["scores"]["m"] == 0.0

@@ -317,12 +317,20 @@ def test_structured_model_end_to_end_on_a_run_folder(run_dir):
         M, S, A = f["policy_mean"].shape
         assert f["policy_draws"].shape == (2, 60, M, S, A) == f["reward_draws"].shape
         np.testing.assert_allclose(f["policy_mean"].sum(axis=2), 1.0, atol=1e-6)
-        np.testing.assert_allclose(f["policy_draws"].astype(np.float64).mean(axis=(0, 1)),
-                                   f["policy_mean"], atol=1e-5)
+        # the mean is the draws' at visited cells; at unvisited ones it is Rao-Blackwellised
+        # (the mean over conditional draws), the same posterior predictive within MC error
+        vis = f["counts"].sum(axis=-1) > 0
+        assert (~vis).any()
+        mean_draws = f["policy_draws"].astype(np.float64).mean(axis=(0, 1))
+        np.testing.assert_allclose(mean_draws[vis], f["policy_mean"][vis], atol=1e-5)
+        assert np.max(np.abs(mean_draws - f["policy_mean"])[~vis]) > 1e-4
+        assert np.max(np.abs(mean_draws - f["policy_mean"])[~vis]) < 0.2
+        assert "policy_predictive_draws" not in f.files
         assert f["reward_mean"].shape == (M, S, A)
     assert (run_dir / "posterior_model-structured.npz").exists()
     tree = xr.open_datatree(run_dir / "posterior.nc", engine="h5netcdf")
     assert tree["log_likelihood"]["vehicle_loglik"].shape[:2] == (2, 60)
+    assert "policy_predictive" not in tree["posterior"]
     assert tree.attrs["model"] == "structured"
 
 

@@ -554,3 +554,75 @@ def test_the_blocked_whitening_product_is_the_dense_one(n_blocks):
         got = np.asarray(st.upper_matvec(
             st.upper_row_blocks(M, n_blocks, jnp.float64), jnp.asarray(z)))
         np.testing.assert_allclose(got, M @ z, rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------
+# the Rao-Blackwellised posterior predictive at unvisited cells
+
+
+def test_unvisited_marginals_are_the_blocks_of_the_exact_conditional():
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp, unvisited=(2, 4))
+    data, _ = density(N, mdp, options("ordered"))
+    rest, W, Sf = st.conditional(data)
+    marg = st.unvisited_marginals(data, rest, W, Sf)
+    K = mdp.n_actions - 1
+    assert marg["m"].tolist() == [0, 0] and marg["s"].tolist() == [2, 4]
+    M, S = N.shape[:2]
+    # the same blocks from the joint prior covariance, conditioned by hand
+    Syy = st.joint_covariance(data, data["scales"] ** 2, M)
+    vis_y = M * S + data["vis"]
+    for j, s in enumerate((2, 4)):
+        idx = M * S + s * K + np.arange(K)  # section 0
+        Svv = Syy[np.ix_(vis_y, vis_y)]
+        Wc = np.linalg.solve(Svv, Syy[np.ix_(vis_y, idx)]).T
+        Cc = Syy[np.ix_(idx, idx)] - Wc @ Syy[np.ix_(vis_y, idx)]
+        np.testing.assert_allclose(marg["W"][j * K:(j + 1) * K], Wc, atol=1e-8)
+        np.testing.assert_allclose(marg["L"][j] @ marg["L"][j].T, Cc, atol=1e-8)
+
+
+def test_predictive_policy_is_the_conditional_mean_of_the_policy():
+    """At an unvisited cell, the mean over R conditional draws estimates E[pi_c | h_vis];
+    compared with a brute-force estimate from 200,000 draws of the Gaussian conditional."""
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp, unvisited=(4,))
+    data, dens = density(N, mdp, options("ordered"))
+    rest, W, Sf = st.conditional(data)
+    marg = st.unvisited_marginals(data, rest, W, Sf)
+    rng = np.random.default_rng(3)
+    hv = data["hstar"][None] + 0.1 * rng.standard_normal((2, data["hstar"].size))
+    pol = np.full((2, *N.shape), np.nan)
+    out = st.predictive_policy(pol, hv, data["H"], marg, 4000, np.random.default_rng(5))
+    # visited cells keep the draw's own policy (here NaN), the unvisited one is filled
+    assert np.isnan(out[:, 0, 0]).all() and np.isfinite(out[:, 0, 4]).all()
+    np.testing.assert_allclose(out[:, 0, 4].sum(-1), 1.0)
+    for d in range(2):
+        mu = marg["W"] @ hv[d]
+        h = mu + rng.standard_normal((200_000, mu.size)) @ marg["L"][0].T
+        lg = h @ data["H"].T
+        p = np.exp(lg - lg.max(1, keepdims=True))
+        ref = (p / p.sum(1, keepdims=True)).mean(0)
+        np.testing.assert_allclose(out[d, 0, 4], ref, atol=0.01)
+
+
+def test_rao_blackwellised_mean_leaves_the_draws_and_cuts_the_monte_carlo_error():
+    mdp = tiny_mdp()
+    N = tiny_counts(mdp, unvisited=(4,))
+    z = np.random.default_rng(8).standard_normal((400, tiny_counts(mdp).sum(-1).astype(bool)
+                                                  .sum() * (mdp.n_actions - 1)))
+    outs = {}
+    for R in (0, 32):
+        _, dens = density(N, mdp, options("ordered", predictive_draws=R))
+        outs[R] = dens.derive({"z": z})
+    assert "policy_predictive" not in outs[0]
+    # the posterior draws (intervals, coverage, posterior.nc) are the same with and without
+    np.testing.assert_array_equal(outs[0]["policy"], outs[32]["policy"])
+    pred = outs[32]["policy_predictive"]
+    vis = N.sum(-1) > 0
+    np.testing.assert_array_equal(pred[:, vis], outs[0]["policy"][:, vis])
+    # at the unvisited cell: the same mean within Monte Carlo error, a smaller spread (the
+    # law of total variance: the conditional draws' share, about half here, is gone)
+    plain, rb = outs[0]["policy"][:, 0, 4], pred[:, 0, 4]
+    se = plain.std(0) / np.sqrt(len(z))
+    assert np.all(np.abs(plain.mean(0) - rb.mean(0)) < 4 * se + 1e-4)
+    assert np.all(rb.std(0) < 0.8 * plain.std(0))

@@ -287,7 +287,7 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
     reuse: dict[str, gen.Fitted] = {}
     if run_entry in names:
         reuse[run_entry] = gen.Fitted(np.asarray(model.policy_mean), b, gen._draws_of(model),
-                                      0.0, model_note)
+                                      0.0, model_note, gen._predictive_of(model))
     kw: dict[str, Any] = {"fitter": fitter, "settings": settings, "seed": seed, "nuts": nuts}
     t0 = time.perf_counter()
     fits = gen.fit_models(train, mdp, b, names, progress=progress, reuse=reuse, **kw)

@@ -76,6 +76,9 @@ class Fitted:
     draws: np.ndarray | None = None
     seconds: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
+    #: per-draw policies whose mean is ``policy`` (Rao-Blackwellised at unvisited cells for
+    #: the structured model), for the Monte Carlo error; None: ``draws``
+    mean_draws: np.ndarray | None = None
 
 
 Fitter = Callable[..., Any]
@@ -139,6 +142,16 @@ def _draws_of(result: Any) -> np.ndarray | None:
     return d if d.ndim == 5 else None
 
 
+def _predictive_of(result: Any) -> np.ndarray | None:
+    from mergeirl.inference.result import PREDICTIVE
+
+    values = getattr(getattr(result, "draws", None), "values", None)
+    if not isinstance(values, Mapping) or PREDICTIVE not in values:
+        return None
+    d = np.asarray(values[PREDICTIVE])
+    return d if d.ndim == 5 else None
+
+
 def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str], *,
                fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
                nuts: Mapping[str, int] | None = None, progress: bool = False,
@@ -177,7 +190,7 @@ def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str],
                 if "scales" in s:
                     info["scales"] = s["scales"]
             out[name] = Fitted(np.asarray(res.policy_mean), b, _draws_of(res),
-                               time.perf_counter() - t0, info)
+                               time.perf_counter() - t0, info, _predictive_of(res))
     return out
 
 
@@ -272,16 +285,19 @@ def mcse_table(fits: dict[str, Fitted], frames: pd.DataFrame, mdp: MDP,
                focus: dict[str, Any] | None = None) -> dict[str, Any]:
     """``{"scores": {MODEL: MCSE}, "focus": {OTHER: MCSE of the difference}}``: the Monte
     Carlo standard error of each sampled model's score on ``frames``
-    (:func:`mergeirl.scoring.predictive_mcse`; 0 for a model without draws) and of the
+    (:func:`mergeirl.scoring.predictive_mcse` over the per-draw policies whose mean was
+    scored, ``Fitted.mean_draws`` where the model Rao-Blackwellises; 0 for a model without
+    draws) and of the
     focus model's paired differences (independent fits: the root sum of squares)."""
     S, A = mdp.n_states, mdp.n_actions
     out: dict[str, float] = {}
     for name, f in fits.items():
-        if f.draws is None:
+        draws = f.draws if f.mean_draws is None else f.mean_draws
+        if draws is None:
             out[name] = 0.0
             continue
         counts, _ = task_counts(frames, f.bounds, S, A)
-        out[name] = scoring.predictive_mcse(f.draws, counts)
+        out[name] = scoring.predictive_mcse(draws, counts)
     table: dict[str, Any] = {"scores": out}
     if focus is not None and focus.get("model") in out:
         m0 = out[focus["model"]]

@@ -172,6 +172,11 @@ class StructuredOptions(NUTSOptions):
                              help="structured: iterations of the empirical-Bayes search")
     derive_seed: int = option(0, ge=0, cli=False,
                               help="structured: mixed into the seed of the conditional draws")
+    predictive_draws: int = option(32, ge=0, cli=False,
+                                   help="structured: conditional draws of every unvisited "
+                                        "cell's logits per NUTS draw for the posterior "
+                                        "predictive mean (Rao-Blackwellised; 0: the "
+                                        "posterior draws' own)")
     whiten_dtype: str = option("float32", choices=WHITEN_DTYPES, cli=False,
                                help="structured: precision of the stored whitening matrix "
                                     "(float32: 2.4x faster, exact for the density it computes)")

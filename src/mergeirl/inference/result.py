@@ -17,6 +17,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+#: the derived per-draw policies of a Rao-Blackwellised posterior predictive: not posterior
+#: draws, so neither posterior.nc nor the draws of posterior.npz hold them
+PREDICTIVE = "policy_predictive"
+
 
 @runtime_checkable
 class Posterior(Protocol):
@@ -94,7 +98,8 @@ def write_posterior(run: Path | str, result: Posterior, *, bounds: np.ndarray, N
     if draws is not None:
         from mergeirl.inference import netcdf
 
-        tree = netcdf.datatree(draws.values, draws.stats, counts=N, vehicles=vehicles,
+        values = {k: v for k, v in draws.values.items() if k != PREDICTIVE}
+        tree = netcdf.datatree(values, draws.stats, counts=N, vehicles=vehicles,
                                attrs={"model": result.model, "method": result.method,
                                       "seed": int(summary.get("seed", 0))})
         netcdf.write(nc, tree)
@@ -131,6 +136,14 @@ class SamplerResult:
     @property
     def policy_draws(self) -> np.ndarray:
         return np.asarray(self.draws.values["policy"])
+
+    @property
+    def predictive_draws(self) -> np.ndarray:
+        """Per-draw policies whose mean is ``policy_mean``: the Rao-Blackwellised ones
+        (``policy_predictive``, :func:`mergeirl.inference.structured.predictive_policy`)
+        where the model derives them, else the posterior draws.  For the Monte Carlo error
+        of the mean, not for intervals."""
+        return np.asarray(self.draws.values.get(PREDICTIVE, self.draws.values["policy"]))
 
     @property
     def seconds(self) -> float:
@@ -183,6 +196,9 @@ def sampler_result(model: str, draws: Any, N: np.ndarray, *, settings: dict[str,
     diag = dg.nuts_convergence(pi[:, :, mon[:, 0], mon[:, 1], mon[:, 2]], scales, draws.stats,
                                draws.settings.max_tree_depth)
     diag["monitor_min_visits"] = 1
-    return SamplerResult(model=model, draws=draws, policy_mean=draws.mean("policy"),
-                         reward_mean=draws.mean("reward"), policy_chains=draws.chain_means("policy"),
+    # the posterior predictive: Rao-Blackwellised at unvisited cells where the model can
+    pred = PREDICTIVE if PREDICTIVE in draws.values else "policy"
+    chains = draws.chain_means(pred)
+    return SamplerResult(model=model, draws=draws, policy_mean=chains.mean(axis=0),
+                         reward_mean=draws.mean("reward"), policy_chains=chains,
                          monitored=mon, diagnostics=diag, settings=settings, extra=extra or {})

@@ -71,6 +71,13 @@ coordinates the posterior is thin and tilted, so a diagonal mass matrix cannot f
    beyond second order at ``h*``: close to standard normal.  The map is affine (constant
    Jacobian), so the target is exactly the posterior.
 
+3. Rao-Blackwellised predictive.  A cell's policy depends on its centred logits alone,
+   and an unvisited cell's given ``h_vis`` is Gaussian (:func:`unvisited_marginals`);
+   ``derive`` keeps one conditional draw per NUTS draw as the posterior draw, and adds
+   ``policy_predictive``, the mean of the policy over ``predictive_draws`` more
+   (:func:`predictive_policy`), whose average is the posterior mean policy of the fit: the
+   same expectation with far less Monte Carlo error where no frame informs the cell.
+
 The price is one dense triangular product per gradient (``L^-T z`` and its transpose), not
 a sparse one; per effective draw it is still far cheaper than the sparse chart (below).
 What this gives on thesis-size data, and why the default runs 1,000 draws a chain, is
@@ -941,11 +948,78 @@ def build(data: dict[str, np.ndarray], options: StructuredOptions) -> Density:
         loglik_obs = np.einsum("msa,dmsa->dm", data["N"], logpol)
         out = {"policy": policy, "reward": reward, "value": V, "loglik": loglik_obs.sum(1),
                "loglik_section": loglik_obs}
+        if options.predictive_draws > 0:
+            if "unvisited" not in cond:
+                cond["unvisited"] = unvisited_marginals(data, cond["rest"], cond["W"],
+                                                        cond["S"])
+            out["policy_predictive"] = predictive_policy(
+                policy, hv, data["H"], cond["unvisited"], options.predictive_draws, rng)
         for name, val in zip(scale_names(data["Eeta"].shape[0]), data["scales"], strict=True):
             out[name] = np.full(D, float(val))
         return out
 
     return Density(potential=potential, init=init, derive=derive, scale_names=())
+
+
+def unvisited_marginals(data: dict[str, np.ndarray], rest: np.ndarray, W: np.ndarray,
+                        Sf: np.ndarray) -> dict[str, np.ndarray]:
+    """Each unvisited cell's conditional law given ``h_vis`` (:func:`conditional`'s
+    ``y_rest ~ N(W h_vis, Sf Sf^T)``), marginally: ``h_c | h_vis ~ N(W_c h_vis, L_c L_c^T)``.
+
+    Keys ``m``, ``s`` (the cells, section and state), ``W`` (rows of W, cell-major, K per
+    cell) and ``L`` (cells, K, K; lower Cholesky factors of the K x K diagonal blocks of
+    the conditional covariance, which does not depend on ``h_vis``).  A cell's policy
+    depends on its centred logits ``h_c`` alone, so these marginals are all that the
+    posterior predictive at the cell needs.
+    """
+    M, S, A = data["N"].shape
+    K = A - 1
+    seen = np.zeros(M * S, dtype=bool)
+    seen[data["vis_m"] * S + data["vis_s"]] = True
+    cells = np.nonzero(~seen)[0]
+    pos = np.searchsorted(rest, M * S + (cells[:, None] * K + np.arange(K)).ravel())
+    if not np.array_equal(rest[pos], M * S + (cells[:, None] * K + np.arange(K)).ravel()):
+        raise AssertionError("unvisited cells' logits are missing from the conditioned set")
+    Sc = Sf[pos].reshape(cells.size, K, -1)
+    C = np.einsum("ckj,clj->ckl", Sc, Sc)
+    jit = JITTER * np.maximum(np.einsum("ckk->c", C) / K, 1e-300)
+    L = np.linalg.cholesky(C + jit[:, None, None] * np.eye(K))
+    return {"m": cells // S, "s": cells % S, "W": W[pos], "L": L}
+
+
+PREDICTIVE_CHUNK = 64  # NUTS draws at a time (memory: chunk x R x cells x A)
+
+
+def predictive_policy(policy: np.ndarray, hv: np.ndarray, H: np.ndarray,
+                      marg: dict[str, np.ndarray], R: int, rng: np.random.Generator
+                      ) -> np.ndarray:
+    """Rao-Blackwellised policy draws (D, M, S, A): at every unvisited cell the mean of
+    ``softmax(H h_c)`` over ``R`` conditional draws of ``h_c`` given the draw's ``h_vis``
+    (``hv``, (D, C K)), i.e. a Monte Carlo estimate of ``E[pi_c | h_vis]``; the visited
+    cells' policy is a function of ``h_vis`` and stays as drawn.
+
+    Their mean over the posterior draws is the same posterior predictive as the mean of
+    ``policy`` but with the conditional draws' share of the Monte Carlo error divided by
+    about sqrt(R) (Rao-Blackwellisation; Robert & Casella 2004, Sec. 4.2): where no frame
+    informs a cell (unseen cells) that share is most of it.  Not posterior draws: intervals
+    and coverage use ``policy``.
+    """
+    out = np.array(policy, copy=True)
+    if marg["m"].size == 0:
+        return out
+    D = hv.shape[0]
+    n_u, K = marg["L"].shape[:2]
+    mean = (hv @ marg["W"].T).reshape(D, n_u, K)
+    for lo in range(0, D, PREDICTIVE_CHUNK):
+        mu = mean[lo:lo + PREDICTIVE_CHUNK]
+        eps = rng.standard_normal((mu.shape[0], R, n_u, K))
+        hc = mu[:, None] + np.einsum("cij,drcj->drci", marg["L"], eps)
+        logits = hc @ H.T
+        logits -= logits.max(axis=-1, keepdims=True)
+        p = np.exp(logits)
+        p /= p.sum(axis=-1, keepdims=True)
+        out[lo:lo + mu.shape[0], marg["m"], marg["s"]] = p.mean(axis=1)
+    return out
 
 
 def laplace_policy(data: dict[str, np.ndarray], soft: bool = True) -> np.ndarray:
