@@ -172,3 +172,27 @@ def test_monte_carlo_error_uses_the_draws_whose_mean_was_scored():
     flat = np.broadcast_to(p, draws.shape)  # every draw's conditional mean is the same
     table = gen.mcse_table({"m": gen.Fitted(p, b, draws, mean_draws=flat)}, frames, mdp)
     assert table["scores"]["m"] == 0.0
+
+
+def test_what_is_held_out_follows_the_design_seed_not_the_fits_seed(run):
+    """Refits with another seed score the same removed cells and curve subsets, so that
+    their spread measures the fits' Monte Carlo error alone."""
+    path, _, made = run
+    from mergeirl.runfolder import load_mdp, load_trajectories
+    from mergeirl.tasks import heldout_split
+
+    traj, mdp = load_trajectories(path), load_mdp(path)
+    b = np.array([[0.0, 600.0], [600.0, 1200.0]])
+    train, test = heldout_split(traj, 0.25, 0)
+    kw = {"fitter": _Fitter(), "settings": {}, "progress": False}
+    un = {(s, d): gen.unseen_cells(train, test, mdp, b, ["bc"], seed=s, design_seed=d, **kw)
+          for s, d in ((0, 0), (1, 0), (0, 1), (1, None))}
+    assert un[(0, 0)]["removed"] == un[(1, 0)]["removed"]
+    assert un[(0, 1)]["removed"] != un[(0, 0)]["removed"]
+    assert un[(1, None)]["removed"] == un[(0, 1)]["removed"]  # None: the fits' seed
+    def bc_score(seed: int, design: int) -> float:  # bc's score: a function of the subset
+        row = gen.learning_curve(train, test, mdp, b, ["bc"], seed=seed, design_seed=design,
+                                 fractions=(0.1,), **kw)[0]
+        return row["scores"]["bc"]["loglik"]
+
+    assert bc_score(5, 0) == bc_score(6, 0) != bc_score(5, 1)

@@ -297,7 +297,7 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
                            "compare_nuts": dict(nuts) or None}
     if folds >= 2:
         out["cv"] = gen.cross_validate(traj, mdp, b, names, folds=folds, truth=truth,
-                                       progress=progress, **kw)
+                                       progress=progress, design_seed=split_seed, **kw)
     else:
         out["cv"] = {"folds": 1, "split_seed": split_seed,
                      **scoring.score_table(gen.per_vehicle(fits, on, vehicles, truth),
@@ -307,10 +307,14 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
                        for name, f in fits.items()}
     if truth is not None:
         out["policy_error"] = gen.policy_errors(fits, truth, traj)
+    # what is held out (folds, curve subsets, removed cells) follows the split's seed, the
+    # fits the run's: a refit with another seed scores the same design
     out["curve"] = (gen.learning_curve(train, test, mdp, b, names, truth=truth, full=fits,
-                                       progress=progress, **kw) if curve else None)
+                                       progress=progress, design_seed=split_seed, **kw)
+                    if curve else None)
     out["unseen_cells"] = (gen.unseen_cells(train, test, mdp, b, names, truth=truth,
-                                            progress=progress, **kw) if unseen else None)
+                                            progress=progress, design_seed=split_seed, **kw)
+                           if unseen else None)
     out["calibration"] = (gen.calibrate(fits, train, on, mdp, seed=seed) if calibrate
                           else None)
     out["comparison_seconds"] = time.perf_counter() - t0

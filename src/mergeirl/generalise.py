@@ -222,15 +222,17 @@ def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: An
                    seed: int = 0, nuts: Mapping[str, int] | None = None,
                    fractions: Sequence[float] = CURVE_FRACTIONS,
                    truth: dict[str, np.ndarray] | None = None,
-                   full: dict[str, Fitted] | None = None, progress: bool = False
-                   ) -> list[dict[str, Any]]:
+                   full: dict[str, Fitted] | None = None, progress: bool = False,
+                   design_seed: int | None = None) -> list[dict[str, Any]]:
     """Scores of every model trained on nested, seeded fractions of the training vehicles,
-    all on the same held-out vehicles; ``full`` are the fits on every training vehicle."""
+    all on the same held-out vehicles; ``full`` are the fits on every training vehicle.
+    ``design_seed`` (default ``seed``) draws the subsets, ``seed`` seeds the fits."""
     b = check_bounds(bounds)
     test = _frames_on(test, b)
     vehicles = np.unique(test["vehicle"].to_numpy())
     train_ids = np.unique(train["vehicle"].to_numpy())
-    order = np.random.default_rng([seed, 15]).permutation(train_ids)
+    order = np.random.default_rng([seed if design_seed is None else design_seed, 15]
+                                  ).permutation(train_ids)
     out = []
     for frac in fractions:
         if not 0 < frac <= 1:
@@ -254,10 +256,12 @@ def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
                  names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
                  seed: int = 0, nuts: Mapping[str, int] | None = None,
                  share: float = UNSEEN_SHARE,
-                 truth: dict[str, np.ndarray] | None = None, progress: bool = False
-                 ) -> dict[str, Any]:
+                 truth: dict[str, np.ndarray] | None = None, progress: bool = False,
+                 design_seed: int | None = None) -> dict[str, Any]:
     """Remove a seeded ``share`` of the visited (section, state) cells from training, fit
-    every model, and score the held-out frames in the removed cells."""
+    every model, and score the held-out frames in the removed cells.  ``design_seed``
+    (default ``seed``) draws the cells, ``seed`` seeds the fits: refits with another
+    ``seed`` on the same cells measure the fits' Monte Carlo spread."""
     b = check_bounds(bounds)
     S = mdp.n_states
     def cells(frames: pd.DataFrame) -> np.ndarray:  # m * S + s, -1 off the road
@@ -267,7 +271,8 @@ def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
     cell_tr = cells(train)
     visited = np.unique(cell_tr[cell_tr >= 0])
     k = max(1, int(round(share * visited.size)))
-    removed = np.sort(np.random.default_rng([seed, 16]).choice(visited, size=k, replace=False))
+    rng = np.random.default_rng([seed if design_seed is None else design_seed, 16])
+    removed = np.sort(rng.choice(visited, size=k, replace=False))
     kept = train.loc[~np.isin(cell_tr, removed)]
     scored = test.loc[np.isin(cells(test), removed)]
     vehicles = np.unique(scored["vehicle"].to_numpy())
@@ -310,13 +315,14 @@ def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[st
                    folds: int, fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
                    nuts: Mapping[str, int] | None = None,
                    truth: dict[str, np.ndarray] | None = None,
-                   progress: bool = False) -> dict[str, Any]:
+                   progress: bool = False, design_seed: int | None = None) -> dict[str, Any]:
     """K-fold cross-validation by vehicle: every vehicle is held out once, and the scores
-    pool every vehicle's held-out log-likelihood."""
+    pool every vehicle's held-out log-likelihood.  ``design_seed`` (default ``seed``) draws
+    the folds, ``seed`` seeds the fits."""
     b = check_bounds(bounds)
     frames = _frames_on(traj, b)
     vehicles = np.unique(frames["vehicle"].to_numpy())
-    fold_of = scoring.vehicle_folds(vehicles, folds, seed)
+    fold_of = scoring.vehicle_folds(vehicles, folds, seed if design_seed is None else design_seed)
     fold = fold_of[np.searchsorted(vehicles, frames["vehicle"].to_numpy())]
     # every vehicle is scored in one fold only, so the folds' per-vehicle arrays add up
     table: dict[str, tuple[np.ndarray, np.ndarray]] = {}
