@@ -172,11 +172,13 @@ class StructuredOptions(NUTSOptions):
                              help="structured: iterations of the empirical-Bayes search")
     derive_seed: int = option(0, ge=0, cli=False,
                               help="structured: mixed into the seed of the conditional draws")
-    predictive_draws: int = option(32, ge=0, cli=False,
-                                   help="structured: conditional draws of every unvisited "
-                                        "cell's logits per NUTS draw for the posterior "
-                                        "predictive mean (Rao-Blackwellised; 0: the "
-                                        "posterior draws' own)")
+    # 8: on the demo's unseen cells the score's Monte Carlo error stops falling at 4 (the
+    # NUTS draws' share is what is left), and 8 cost ~0.5 ms a draw (docs/inference.md)
+    predictive_draws: int = option(8, ge=0, cli=False,
+                                   help="structured: conditional draws (in antithetic pairs) "
+                                        "of every unvisited cell's logits per NUTS draw for "
+                                        "the posterior predictive mean (Rao-Blackwellised; "
+                                        "0: the posterior draws' own)")
     whiten_dtype: str = option("float32", choices=WHITEN_DTYPES, cli=False,
                                help="structured: precision of the stored whitening matrix "
                                     "(float32: 2.4x faster, exact for the density it computes)")

@@ -74,9 +74,10 @@ coordinates the posterior is thin and tilted, so a diagonal mass matrix cannot f
 3. Rao-Blackwellised predictive.  A cell's policy depends on its centred logits alone,
    and an unvisited cell's given ``h_vis`` is Gaussian (:func:`unvisited_marginals`);
    ``derive`` keeps one conditional draw per NUTS draw as the posterior draw, and adds
-   ``policy_predictive``, the mean of the policy over ``predictive_draws`` more
-   (:func:`predictive_policy`), whose average is the posterior mean policy of the fit: the
-   same expectation with far less Monte Carlo error where no frame informs the cell.
+   ``policy_predictive``, the mean of the policy over ``predictive_draws`` more, in
+   antithetic pairs (:func:`predictive_policy`), whose average is the posterior mean
+   policy of the fit: the same expectation with far less Monte Carlo error where no frame
+   informs the cell.
 
 The price is one dense triangular product per gradient (``L^-T z`` and its transpose), not
 a sparse one; per effective draw it is still far cheaper than the sparse chart (below).
@@ -995,30 +996,38 @@ def predictive_policy(policy: np.ndarray, hv: np.ndarray, H: np.ndarray,
                       ) -> np.ndarray:
     """Rao-Blackwellised policy draws (D, M, S, A): at every unvisited cell the mean of
     ``softmax(H h_c)`` over ``R`` conditional draws of ``h_c`` given the draw's ``h_vis``
-    (``hv``, (D, C K)), i.e. a Monte Carlo estimate of ``E[pi_c | h_vis]``; the visited
-    cells' policy is a function of ``h_vis`` and stays as drawn.
+    (``hv``, (D, C K)), in antithetic pairs (``R`` rounded up to even), i.e. a Monte Carlo
+    estimate of ``E[pi_c | h_vis]``; the visited cells' policy is a function of ``h_vis``
+    and stays as drawn.
 
     Their mean over the posterior draws is the same posterior predictive as the mean of
-    ``policy`` but with the conditional draws' share of the Monte Carlo error divided by
-    about sqrt(R) (Rao-Blackwellisation; Robert & Casella 2004, Sec. 4.2): where no frame
-    informs a cell (unseen cells) that share is most of it.  Not posterior draws: intervals
-    and coverage use ``policy``.
+    ``policy`` but with the conditional draws' share of the Monte Carlo error mostly gone
+    (Rao-Blackwellisation, Robert & Casella 2004, Sec. 4.2; antithetic variates, Hammersley
+    & Morton 1956): where no frame informs a cell (unseen cells) that share is most of it.  Not
+    posterior draws: intervals and coverage use ``policy``.
     """
     out = np.array(policy, copy=True)
     if marg["m"].size == 0:
         return out
     D = hv.shape[0]
     n_u, K = marg["L"].shape[:2]
-    mean = (hv @ marg["W"].T).reshape(D, n_u, K)
+    A = H.shape[0]
+    # logits H h_c = H mu_c + (H L_c) eps: the mean logits once, the noise by batched BLAS
+    mean = (hv @ marg["W"].T).reshape(D, n_u, K) @ H.T  # (D, cells, A)
+    G = np.swapaxes(H @ marg["L"], 1, 2)  # (cells, K, A): (H L_c)^T
+    half = (R + 1) // 2
     for lo in range(0, D, PREDICTIVE_CHUNK):
         mu = mean[lo:lo + PREDICTIVE_CHUNK]
-        eps = rng.standard_normal((mu.shape[0], R, n_u, K))
-        hc = mu[:, None] + np.einsum("cij,drcj->drci", marg["L"], eps)
-        logits = hc @ H.T
+        d = mu.shape[0]
+        eps = rng.standard_normal((n_u, d * half, K))
+        noise = np.matmul(eps, G).reshape(n_u, d, half, A)
+        # antithetic pairs (eps, -eps): the conditional law is symmetric about its mean, and
+        # the pair cancels the noise's odd-order terms in the average
+        logits = np.concatenate([noise, -noise], axis=2) + mu.transpose(1, 0, 2)[:, :, None]
         logits -= logits.max(axis=-1, keepdims=True)
-        p = np.exp(logits)
-        p /= p.sum(axis=-1, keepdims=True)
-        out[lo:lo + mu.shape[0], marg["m"], marg["s"]] = p.mean(axis=1)
+        np.exp(logits, out=logits)
+        logits /= logits.sum(axis=-1, keepdims=True)
+        out[lo:lo + d, marg["m"], marg["s"]] = logits.mean(axis=2).transpose(1, 0, 2)
     return out
 
 
