@@ -173,7 +173,7 @@ class StructuredOptions(NUTSOptions):
     derive_seed: int = option(0, ge=0, cli=False,
                               help="structured: mixed into the seed of the conditional draws")
     # 8: on the demo's unseen cells the score's Monte Carlo error stops falling at 4 (the
-    # NUTS draws' share is what is left), and 8 cost ~0.5 ms a draw (docs/inference.md)
+    # NUTS draws' share is what is left), and 8 cost ~1 ms a draw (docs/inference.md)
     predictive_draws: int = option(8, ge=0, cli=False,
                                    help="structured: conditional draws (in antithetic pairs) "
                                         "of every unvisited cell's logits per NUTS draw for "
