@@ -143,6 +143,8 @@ def _draws_of(result: Any) -> np.ndarray | None:
 
 
 def _predictive_of(result: Any) -> np.ndarray | None:
+    """A sampler result's Rao-Blackwellised per-draw policies (chains, draws, M, S, A);
+    None where its model derives none (the posterior draws then serve)."""
     from mergeirl.inference.result import PREDICTIVE
 
     values = getattr(getattr(result, "draws", None), "values", None)
@@ -292,8 +294,8 @@ def mcse_table(fits: dict[str, Fitted], frames: pd.DataFrame, mdp: MDP,
     Carlo standard error of each sampled model's score on ``frames``
     (:func:`mergeirl.scoring.predictive_mcse` over the per-draw policies whose mean was
     scored, ``Fitted.mean_draws`` where the model Rao-Blackwellises; 0 for a model without
-    draws) and of the
-    focus model's paired differences (independent fits: the root sum of squares)."""
+    draws) and of the focus model's paired differences (independent fits: the root sum of
+    squares)."""
     S, A = mdp.n_states, mdp.n_actions
     out: dict[str, float] = {}
     for name, f in fits.items():

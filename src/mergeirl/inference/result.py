@@ -138,14 +138,6 @@ class SamplerResult:
         return np.asarray(self.draws.values["policy"])
 
     @property
-    def predictive_draws(self) -> np.ndarray:
-        """Per-draw policies whose mean is ``policy_mean``: the Rao-Blackwellised ones
-        (``policy_predictive``, :func:`mergeirl.inference.structured.predictive_policy`)
-        where the model derives them, else the posterior draws.  For the Monte Carlo error
-        of the mean, not for intervals."""
-        return np.asarray(self.draws.values.get(PREDICTIVE, self.draws.values["policy"]))
-
-    @property
     def seconds(self) -> float:
         return float(self.draws.seconds)
 

@@ -978,8 +978,9 @@ def unvisited_marginals(data: dict[str, np.ndarray], rest: np.ndarray, W: np.nda
     seen = np.zeros(M * S, dtype=bool)
     seen[data["vis_m"] * S + data["vis_s"]] = True
     cells = np.nonzero(~seen)[0]
-    pos = np.searchsorted(rest, M * S + (cells[:, None] * K + np.arange(K)).ravel())
-    if not np.array_equal(rest[pos], M * S + (cells[:, None] * K + np.arange(K)).ravel()):
+    want = M * S + (cells[:, None] * K + np.arange(K)).ravel()  # their logits' places in y
+    pos = np.searchsorted(rest, want)
+    if not np.array_equal(rest[pos], want):
         raise AssertionError("unvisited cells' logits are missing from the conditioned set")
     Sc = Sf[pos].reshape(cells.size, K, -1)
     C = np.einsum("ckj,clj->ckl", Sc, Sc)
