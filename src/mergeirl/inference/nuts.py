@@ -183,7 +183,8 @@ def _chains(build: Callable[[Any, Any], Density], data: Any, options: Any, chain
     # compiled: numpyro evaluates the start's value and gradient outside its sampler, which
     # for a plain potential compiles some 100 one-operation programs (5-6 s a structured fit)
     kernel = NUTS(potential_fn=jax.jit(density.potential),
-                  max_tree_depth=settings.max_tree_depth, target_accept_prob=settings.target_accept, dense_mass=settings.dense_mass,
+                  max_tree_depth=settings.max_tree_depth,
+                  target_accept_prob=settings.target_accept, dense_mass=settings.dense_mass,
                   adapt_mass_matrix=settings.adapt_mass)
     n = len(chains)
     mc = MCMC(kernel, num_warmup=settings.warmup, num_samples=settings.draws, num_chains=n,
