@@ -3,14 +3,25 @@
 from __future__ import annotations
 
 import functools
+import math
+import operator
+import os
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mergeirl.errors import InputError
-from mergeirl.inference.backends import available_cores, backend_name, map_blocks
+from mergeirl.inference.backends import (
+    SideProcess,
+    available_cores,
+    backend_name,
+    map_blocks,
+    side_process,
+    submit,
+)
 
 
 def slow_square(i: int, *, delays: tuple[float, ...]) -> int:
@@ -78,3 +89,65 @@ def test_dask_scheduler_address_keeps_order() -> None:
         out = list(map_blocks(fn, 7, scheduler=cluster.scheduler_address, progress=False))
     assert out == [(i, i * i) for i in range(7)]
     assert np.array_equal([r for _, r in out], np.arange(7) ** 2)
+
+
+def test_side_process_runs_calls_elsewhere_and_raises_their_errors(monkeypatch) -> None:
+    monkeypatch.delenv("MERGEIRL_JAX_CACHE", raising=False)
+    with SideProcess() as side:
+        pid = side.submit(os.getpid)
+        big = side.submit(math.factorial, 30)
+        bad = side.submit(operator.truediv, 1, 0)
+        cache = side.submit(os.getenv, "MERGEIRL_JAX_CACHE")
+        assert pid.result(timeout=60) != os.getpid()
+        assert big.result() == math.factorial(30)
+        with pytest.raises(ZeroDivisionError):
+            bad.result()
+        # the worker's JAX cache is a folder of this process's, removed on leaving
+        folder = cache.result()
+        assert folder and Path(folder).is_dir()
+    assert not Path(folder).exists()
+    # a Dask LocalCluster leaves OPENBLAS_NUM_THREADS=1 and the like in this process's
+    # environment: the worker starts with the values this process started with
+    from mergeirl.inference import backends
+
+    monkeypatch.setattr(backends, "_THREAD_ENV", {"OPENBLAS_NUM_THREADS": None})
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    with SideProcess() as side:
+        assert side.submit(os.getenv, "OPENBLAS_NUM_THREADS").result(timeout=60) is None
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
+    # without a side process the call is made here, when its result is asked for
+    calls: list[int] = []
+    later = submit(None, calls.append, 1)
+    assert calls == []
+    later.result()
+    assert calls == [1]
+    assert side_process(False) is None
+
+
+def test_a_side_process_never_runs_the_callers_main_module(tmp_path) -> None:
+    """A script without a ``__main__`` guard that starts a side process runs once."""
+    import subprocess
+    import sys
+
+    marker = tmp_path / "ran"
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import os\n"
+        "from mergeirl.inference.backends import SideProcess\n"
+        f"with open({str(marker)!r}, 'a') as f:\n"
+        "    f.write('x')\n"
+        "with SideProcess() as side:\n"
+        "    assert side.submit(os.getpid).result() != os.getpid()\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert marker.read_text() == "x"
+
+
+def test_leaving_by_an_error_stops_the_side_process() -> None:
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match="stop"):
+        with SideProcess() as side:
+            side.submit(time.sleep, 120)
+            raise RuntimeError("stop")
+    assert time.perf_counter() - t0 < 60  # terminated, not waited for

@@ -196,3 +196,28 @@ def test_what_is_held_out_follows_the_design_seed_not_the_fits_seed(run):
         return row["scores"]["bc"]["loglik"]
 
     assert bc_score(5, 0) == bc_score(6, 0) != bc_score(5, 1)
+
+
+@pytest.mark.slow
+def test_the_thesis_fitted_in_a_second_process_gives_the_same_numbers(run):
+    """fit_models with a side process: the thesis's NUTS fit runs there (its policy, draws
+    and diagnostics identical to the in-process fit), the others here."""
+    from mergeirl.inference.backends import SideProcess
+    from mergeirl.runfolder import load_mdp, load_trajectories
+
+    path, _, _ = run
+    traj, mdp = load_trajectories(path), load_mdp(path)
+    b = np.array([[0.0, 600.0], [600.0, 1200.0]])
+    kw = {"fitter": ev._default_fitter, "settings": {"thesis": {"max_tree_depth": 3}},
+          "seed": 3, "progress": False, "nuts": {"chains": 2, "warmup": 10, "draws": 15}}
+    here = gen.fit_models(traj, mdp, b, ["thesis", "bc"], **kw)
+    with SideProcess() as side:
+        early = gen.submit_side(side, traj, mdp, b, ["thesis", "bc"], **kw)
+        assert set(early) == {"thesis"}  # only the thesis's NUTS fits go there
+        there = gen.fit_models(traj, mdp, b, ["thesis", "bc"], pending=early, **kw)
+    assert list(there) == ["thesis", "bc"]
+    for name in ("thesis", "bc"):
+        assert np.array_equal(there[name].policy, here[name].policy)
+    assert there["thesis"].draws.shape == (2, 15, 2, mdp.n_states, mdp.n_actions)
+    assert np.array_equal(there["thesis"].draws, here["thesis"].draws)
+    assert there["thesis"].info["diagnostics"] == here["thesis"].info["diagnostics"]

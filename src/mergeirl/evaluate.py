@@ -22,13 +22,14 @@ at each visited state, matched by road position) and the section-bound error.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -38,6 +39,9 @@ from mergeirl.errors import InputError
 from mergeirl.generalise import DEFAULT_MODELS, MODELS, parse_models
 from mergeirl.io import read_json, write_json
 from mergeirl.mdp import MDP
+
+if TYPE_CHECKING:
+    from mergeirl.inference.backends import SideProcess
 from mergeirl.options import OptionError, Options, option
 from mergeirl.runfolder import (
     EVALUATION_JSON,
@@ -132,7 +136,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
              compare_models: Sequence[str] = (), folds: int = 1, curve: bool = False,
              unseen: bool = True, calibrate: bool = True, refit_draws: int = 0,
              refit_chains: int = 0, refit_warmup: int = 0,
-             settings: dict[str, dict[str, Any]] | None = None,
+             settings: dict[str, dict[str, Any]] | None = None, second_process: bool = True,
              **fit_options: Any) -> dict[str, Any]:
     """Split ``traj`` by vehicle (``fraction`` held out, seeded by ``split_seed``), fit the
     model (per section) and the pooled model (whole road) on the training vehicles with
@@ -148,9 +152,13 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
     entry's fit options (the run's model gets ``fit_options``); ``refit_draws``,
     ``refit_chains`` and ``refit_warmup`` > 0 set the draws per chain, the chains and the
     warm-up of every NUTS fit of the comparison and of the refits (0: each model's own).
-    Returns the content of ``evaluation.json``.
+    ``second_process``: the comparison's thesis NUTS fits run in a second process while this
+    one fits the others (:class:`mergeirl.inference.backends.SideProcess`; the same numbers;
+    only with the package's own ``fitter`` and two cores).  Returns the content of ``evaluation.json``.
     """
     fitter = fitter or _default_fitter
+    # a fitter from outside the package may not pickle, or may keep state: it runs here
+    second_process = second_process and getattr(fitter, "__module__", "") == __name__
     from mergeirl.generalise import nuts_overrides
 
     refit = nuts_overrides({"chains": refit_chains, "warmup": refit_warmup,
@@ -242,7 +250,7 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
                                settings=settings or {}, truth=truth, folds=folds, curve=curve,
                                unseen=unseen, calibrate=calibrate, nuts=refit,
                                seed=int(fit_options.get("seed", 0)), split_seed=split_seed,
-                               progress=progress))
+                               progress=progress, second_process=second_process))
     return out
 
 
@@ -274,12 +282,32 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
                 fit_options: dict[str, Any], settings: dict[str, dict[str, Any]],
                 truth: dict[str, np.ndarray] | None, folds: int, curve: bool, unseen: bool,
                 calibrate: bool, nuts: dict[str, int], seed: int, split_seed: int,
-                progress: bool) -> dict[str, Any]:
+                progress: bool, second_process: bool = False) -> dict[str, Any]:
     """The blocks ``cv``, ``curve``, ``unseen_cells`` and ``calibration`` (issue 15)."""
+    from mergeirl import generalise as gen
+    from mergeirl.inference.backends import side_process
+
+    names = gen.parse_models(names)
+    thesis = any(gen.IRL.get(n, ("", "", {}))[:2] == ("thesis", "mcmc") for n in names)
+    side = side_process(second_process and thesis)
+    with side or contextlib.nullcontext():
+        return _compare(train, test, traj, mdp, b, names, fitter=fitter, method=method,
+                        model=model, model_note=model_note, fit_options=fit_options,
+                        settings=settings, truth=truth, folds=folds, curve=curve, unseen=unseen,
+                        calibrate=calibrate, nuts=nuts, seed=seed, split_seed=split_seed,
+                        progress=progress, side=side)
+
+
+def _compare(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp: MDP,
+             b: np.ndarray, names: tuple[str, ...], *, fitter: Fitter, method: str, model: Any,
+             model_note: dict[str, Any], fit_options: dict[str, Any],
+             settings: dict[str, dict[str, Any]], truth: dict[str, np.ndarray] | None,
+             folds: int, curve: bool, unseen: bool, calibrate: bool, nuts: dict[str, int],
+             seed: int, split_seed: int, progress: bool, side: SideProcess | None
+             ) -> dict[str, Any]:
     from mergeirl import generalise as gen
     from mergeirl import scoring
 
-    names = gen.parse_models(names)
     settings = dict(settings)
     run_entry = _entry_of(fit_options, method)
     if run_entry is not None:
@@ -290,14 +318,22 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
                                       0.0, model_note, gen._predictive_of(model))
     kw: dict[str, Any] = {"fitter": fitter, "settings": settings, "seed": seed, "nuts": nuts}
     t0 = time.perf_counter()
-    fits = gen.fit_models(train, mdp, b, names, progress=progress, reuse=reuse, **kw)
+    # the thesis's fits on the training vehicles and on the unseen cells' frames start first,
+    # in the second process, so that they run while this one fits the others
+    early = gen.submit_side(side, train, mdp, b, names, reuse=reuse, progress=progress, **kw)
+    design = gen.unseen_design(train, test, mdp, b, seed=split_seed) if unseen else None
+    early_unseen = (gen.submit_side(side, design.kept, mdp, b, names, progress=progress, **kw)
+                    if design is not None else {})
+    fits = gen.fit_models(train, mdp, b, names, progress=progress, reuse=reuse, pending=early,
+                          **kw)
     on = test.loc[(test["y"] >= b[0, 0]) & (test["y"] < b[-1, 1])]
     vehicles = np.unique(on["vehicle"].to_numpy())
     out: dict[str, Any] = {"models": list(names), "compare_draws": nuts.get("draws"),
                            "compare_nuts": dict(nuts) or None}
     if folds >= 2:
         out["cv"] = gen.cross_validate(traj, mdp, b, names, folds=folds, truth=truth,
-                                       progress=progress, design_seed=split_seed, **kw)
+                                       progress=progress, design_seed=split_seed, side=side,
+                                       **kw)
     else:
         out["cv"] = {"folds": 1, "split_seed": split_seed,
                      **scoring.score_table(gen.per_vehicle(fits, on, vehicles, truth),
@@ -310,11 +346,13 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
     # what is held out (folds, curve subsets, removed cells) follows the split's seed, the
     # fits the run's: a refit with another seed scores the same design
     out["curve"] = (gen.learning_curve(train, test, mdp, b, names, truth=truth, full=fits,
-                                       progress=progress, design_seed=split_seed, **kw)
+                                       progress=progress, design_seed=split_seed, side=side,
+                                       **kw)
                     if curve else None)
     out["unseen_cells"] = (gen.unseen_cells(train, test, mdp, b, names, truth=truth,
-                                            progress=progress, design_seed=split_seed, **kw)
-                           if unseen else None)
+                                            progress=progress, design=design,
+                                            pending=early_unseen, **kw)
+                           if design is not None else None)
     out["calibration"] = (gen.calibrate(fits, train, on, mdp, seed=seed) if calibrate
                           else None)
     out["comparison_seconds"] = time.perf_counter() - t0
@@ -367,6 +405,9 @@ class EvaluateOptions(Options):
                                help="chains of every NUTS refit (0: each model's own)")
     refit_warmup: int = option(0, ge=0, metavar="N",
                                help="warm-up iterations of every NUTS refit (0: each model's own)")
+    second_process: bool = option(True, help="fit the thesis's model in a second process while "
+                                             "the others are fitted (the same numbers; needs "
+                                             "two cores)")
 
     def check(self) -> None:
         if self.models.strip().lower() != "none":
@@ -431,7 +472,8 @@ def evaluate_run(run: Path | str, *, options: EvaluateOptions | None = None,
                    method=method, progress=progress, refind=refind, compare_models=opts.compared(),
                    folds=opts.folds, curve=opts.curve, unseen=opts.unseen,
                    calibrate=opts.calibrate, refit_draws=opts.refit_draws,
-                   refit_chains=opts.refit_chains, refit_warmup=opts.refit_warmup, **settings)
+                   refit_chains=opts.refit_chains, refit_warmup=opts.refit_warmup,
+                   second_process=opts.second_process, **settings)
     if truth is not None:
         out["truth"]["file"] = str(truth)
     out["config"] = {"fraction": fraction, "seed": seed, "method": method,

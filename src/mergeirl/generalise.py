@@ -30,7 +30,7 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -39,6 +39,9 @@ from mergeirl import calibration, scoring
 from mergeirl.errors import InputError
 from mergeirl.mdp import MDP
 from mergeirl.tasks import check_bounds, section_of, task_counts, whole_road
+
+if TYPE_CHECKING:
+    from mergeirl.inference.backends import SideProcess
 
 #: every model the comparison can fit, in the order of evaluation.json
 MODELS = ("structured", "smooth_bc", "thesis", "thesis_lw", "bc", "bc_pooled", "uniform")
@@ -124,14 +127,21 @@ def fit_irl(fitter: Fitter, model: str, method: str, train: pd.DataFrame, mdp: M
     S, A = mdp.n_states, mdp.n_actions
     N, n_traj = task_counts(train, bounds, S, A)
     opts = dict(options)
-    opts.pop("seed", None)
-    opts.pop("progress", None)
     note: dict[str, Any] = {}
     if model == "structured" and opts.get("dispersion", "estimate") == "estimate":
         disp = calibration.dispersion(train, bounds, S, A)
         opts["phi"] = disp["phi"]
         note = {"dispersion": disp, "power": float(opts.get("temper", 1.0)) / disp["phi"]}
-    return fitter(method, N, n_traj, mdp, model=model, seed=seed, progress=progress, **opts), note
+    return fit_counts(fitter, model, method, N, n_traj, mdp, opts, seed=seed,
+                      progress=progress), note
+
+
+def fit_counts(fitter: Fitter, model: str, method: str, N: np.ndarray, n_traj: np.ndarray,
+               mdp: MDP, options: dict[str, Any], *, seed: int, progress: bool) -> Any:
+    """``fitter`` on the counts (M, S, A) and trajectory pieces (M,) with ``options`` (their
+    ``seed`` and ``progress`` give way to the arguments)."""
+    opts = {k: v for k, v in options.items() if k not in ("seed", "progress")}
+    return fitter(method, N, n_traj, mdp, model=model, seed=seed, progress=progress, **opts)
 
 
 def _draws_of(result: Any) -> np.ndarray | None:
@@ -157,18 +167,30 @@ def _predictive_of(result: Any) -> np.ndarray | None:
 def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str], *,
                fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
                nuts: Mapping[str, int] | None = None, progress: bool = False,
-               reuse: dict[str, Fitted] | None = None
-               ) -> dict[str, Fitted]:
+               reuse: dict[str, Fitted] | None = None, side: SideProcess | None = None,
+               pending: dict[str, Pending] | None = None) -> dict[str, Fitted]:
     """Fit each model of ``names`` on ``train`` (frames with y, state, action, vehicle,
-    trajectory); ``reuse`` supplies fits already made on the same frames."""
+    trajectory); ``reuse`` supplies fits already made on the same frames.  With ``side``
+    (a :class:`mergeirl.inference.backends.SideProcess`; ``fitter`` must then be picklable)
+    the thesis's NUTS fits run there while this process fits the others: the same numbers,
+    in about the time of the longer of the two.  ``pending``: fits on the same frames already
+    submitted (:func:`submit_side`)."""
     b = check_bounds(bounds)
     S, A = mdp.n_states, mdp.n_actions
     road = whole_road((float(b[0, 0]), float(b[-1, 1])))
     out: dict[str, Fitted] = {}
     N, _ = task_counts(train, b, S, A)
+    n_vehicles = train["vehicle"].nunique()
+    pending = dict(pending or {})
+    if side is not None:
+        pending.update(submit_side(side, train, mdp, b, [n for n in names if n not in pending],
+                                   fitter=fitter, settings=settings, seed=seed, nuts=nuts,
+                                   progress=progress, reuse=reuse))
     for name in names:
         if reuse and name in reuse:
             out[name] = reuse[name]
+            continue
+        if name in pending:
             continue
         t0 = time.perf_counter()
         if name == "uniform":
@@ -181,19 +203,52 @@ def fit_models(train: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[str],
                                seconds=time.perf_counter() - t0, info=tuned)
         else:
             model, method, opts = irl_options(name, settings, nuts)
-            _say(progress, f"evaluate: fitting {name} ({model}, {method}) on "
-                           f"{train['vehicle'].nunique()} vehicles")
-            res, info = fit_irl(fitter, model, method, train, mdp, b, opts, seed=seed,
-                                progress=progress)
-            summary = getattr(res, "summary", None)
-            if callable(summary):
-                s = summary()
-                info["diagnostics"] = s.get("diagnostics")
-                if "scales" in s:
-                    info["scales"] = s["scales"]
-            out[name] = Fitted(np.asarray(res.policy_mean), b, _draws_of(res),
-                               time.perf_counter() - t0, info, _predictive_of(res))
+            _say(progress, f"evaluate: fitting {name} ({model}, {method}) on {n_vehicles} vehicles")
+            out[name] = _fitted(*fit_irl(fitter, model, method, train, mdp, b, opts, seed=seed,
+                                         progress=progress), b, t0)
+    for name in names:
+        if name not in out:
+            handle, t0 = pending[name]
+            out[name] = _fitted(handle.result(), {}, b, t0)
+    return {name: out[name] for name in names}
+
+
+#: a fit submitted to a side process and the time it was submitted
+Pending = tuple[Any, float]
+
+
+def submit_side(side: SideProcess | None, train: pd.DataFrame, mdp: MDP, bounds: Any,
+                names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
+                seed: int = 0, nuts: Mapping[str, int] | None = None, progress: bool = False,
+                reuse: dict[str, Fitted] | None = None) -> dict[str, Pending]:
+    """Start the thesis's NUTS fits among ``names`` on ``train`` in ``side`` (none without
+    one), for :func:`fit_models`'s ``pending``: they run while this process works on."""
+    if side is None:
+        return {}
+    b = check_bounds(bounds)
+    out: dict[str, Pending] = {}
+    for name in names:
+        if IRL.get(name, ("", "", {}))[:2] != ("thesis", "mcmc") or (reuse and name in reuse):
+            continue
+        model, method, opts = irl_options(name, settings, nuts)
+        _say(progress, f"evaluate: fitting {name} ({model}, {method}) on "
+                       f"{train['vehicle'].nunique()} vehicles, in a second process")
+        N, n_traj = task_counts(train, b, mdp.n_states, mdp.n_actions)
+        out[name] = (side.submit(fit_counts, fitter, model, method, N, n_traj, mdp, opts,
+                                 seed=seed, progress=False), time.perf_counter())
     return out
+
+
+def _fitted(res: Any, info: dict[str, Any], b: np.ndarray, t0: float) -> Fitted:
+    """A fit's :class:`Fitted`, with its diagnostics and scales in ``info``."""
+    summary = getattr(res, "summary", None)
+    if callable(summary):
+        s = summary()
+        info["diagnostics"] = s.get("diagnostics")
+        if "scales" in s:
+            info["scales"] = s["scales"]
+    return Fitted(np.asarray(res.policy_mean), b, _draws_of(res), time.perf_counter() - t0,
+                  info, _predictive_of(res))
 
 
 def per_vehicle(fits: dict[str, Fitted], test: pd.DataFrame, vehicles: np.ndarray,
@@ -225,10 +280,12 @@ def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: An
                    fractions: Sequence[float] = CURVE_FRACTIONS,
                    truth: dict[str, np.ndarray] | None = None,
                    full: dict[str, Fitted] | None = None, progress: bool = False,
-                   design_seed: int | None = None) -> list[dict[str, Any]]:
+                   design_seed: int | None = None, side: SideProcess | None = None
+                   ) -> list[dict[str, Any]]:
     """Scores of every model trained on nested, seeded fractions of the training vehicles,
     all on the same held-out vehicles; ``full`` are the fits on every training vehicle.
-    ``design_seed`` (default ``seed``) draws the subsets, ``seed`` seeds the fits."""
+    ``design_seed`` (default ``seed``) draws the subsets, ``seed`` seeds the fits; ``side``:
+    as in :func:`fit_models`."""
     b = check_bounds(bounds)
     test = _frames_on(test, b)
     vehicles = np.unique(test["vehicle"].to_numpy())
@@ -244,7 +301,7 @@ def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: An
         _say(progress, f"evaluate: learning curve at {frac:g} ({n} training vehicles)")
         fits = fit_models(sub, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
                           nuts=nuts, progress=progress,
-                          reuse=full if n == train_ids.size else None)
+                          reuse=full if n == train_ids.size else None, side=side)
         table = scoring.score_table(per_vehicle(fits, test, vehicles, truth), BASELINES)
         row: dict[str, Any] = {"fraction": float(frac), "vehicles": n,
                                "frames": int(len(sub)), **table}
@@ -254,18 +311,23 @@ def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: An
     return out
 
 
-def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
-                 names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
-                 seed: int = 0, nuts: Mapping[str, int] | None = None,
-                 share: float = UNSEEN_SHARE,
-                 truth: dict[str, np.ndarray] | None = None, progress: bool = False,
-                 design_seed: int | None = None) -> dict[str, Any]:
-    """Remove a seeded ``share`` of the visited (section, state) cells from training, fit
-    every model, and score the held-out frames in the removed cells.  ``design_seed``
-    (default ``seed``) draws the cells, ``seed`` seeds the fits: refits with another
-    ``seed`` on the same cells measure the fits' Monte Carlo spread."""
+@dataclass(frozen=True)
+class UnseenDesign:
+    """The cells removed from training (``m * S + s``), the training frames kept, the held-out
+    frames in the removed cells and the number of visited cells."""
+
+    removed: np.ndarray
+    kept: pd.DataFrame
+    scored: pd.DataFrame
+    visited: int
+
+
+def unseen_design(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any, *,
+                  seed: int = 0, share: float = UNSEEN_SHARE) -> UnseenDesign:
+    """A seeded ``share`` of the visited (section, state) cells of ``train`` removed."""
     b = check_bounds(bounds)
     S = mdp.n_states
+
     def cells(frames: pd.DataFrame) -> np.ndarray:  # m * S + s, -1 off the road
         m = section_of(frames["y"].to_numpy(), b)
         return np.where(m >= 0, m * S + frames["state"].to_numpy(), -1)
@@ -273,17 +335,39 @@ def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
     cell_tr = cells(train)
     visited = np.unique(cell_tr[cell_tr >= 0])
     k = max(1, int(round(share * visited.size)))
-    rng = np.random.default_rng([seed if design_seed is None else design_seed, 16])
+    rng = np.random.default_rng([seed, 16])
     removed = np.sort(rng.choice(visited, size=k, replace=False))
-    kept = train.loc[~np.isin(cell_tr, removed)]
-    scored = test.loc[np.isin(cells(test), removed)]
+    return UnseenDesign(removed, train.loc[~np.isin(cell_tr, removed)],
+                        test.loc[np.isin(cells(test), removed)], int(visited.size))
+
+
+def unseen_cells(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: Any,
+                 names: Sequence[str], *, fitter: Fitter, settings: dict[str, dict[str, Any]],
+                 seed: int = 0, nuts: Mapping[str, int] | None = None,
+                 share: float = UNSEEN_SHARE,
+                 truth: dict[str, np.ndarray] | None = None, progress: bool = False,
+                 design_seed: int | None = None, design: UnseenDesign | None = None,
+                 side: SideProcess | None = None,
+                 pending: dict[str, Pending] | None = None) -> dict[str, Any]:
+    """Remove a seeded ``share`` of the visited (section, state) cells from training, fit
+    every model, and score the held-out frames in the removed cells.  ``design_seed``
+    (default ``seed``) draws the cells (:func:`unseen_design`; ``design``: drawn already),
+    ``seed`` seeds the fits: refits with another ``seed`` on the same cells measure the
+    fits' Monte Carlo spread.  ``side``, ``pending``: as in :func:`fit_models`."""
+    b = check_bounds(bounds)
+    S = mdp.n_states
+    if design is None:
+        design = unseen_design(train, test, mdp, b, share=share,
+                               seed=seed if design_seed is None else design_seed)
+    k = design.removed.size
+    scored = design.scored
     vehicles = np.unique(scored["vehicle"].to_numpy())
-    _say(progress, f"evaluate: unseen cells ({k} of {visited.size} removed)")
-    fits = fit_models(kept, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
-                      nuts=nuts, progress=progress)
+    _say(progress, f"evaluate: unseen cells ({k} of {design.visited} removed)")
+    fits = fit_models(design.kept, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
+                      nuts=nuts, progress=progress, side=side, pending=pending)
     table = scoring.score_table(per_vehicle(fits, scored, vehicles, truth), BASELINES)
-    return {"cells_removed": int(k), "cells_visited": int(visited.size),
-            "removed": [[int(c // S), int(c % S)] for c in removed],
+    return {"cells_removed": int(k), "cells_visited": design.visited,
+            "removed": [[int(c // S), int(c % S)] for c in design.removed],
             "heldout_frames": int(len(scored)), "share": share, **table,
             "mcse": mcse_table(fits, scored, mdp, table.get("focus"))}
 
@@ -317,10 +401,11 @@ def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[st
                    folds: int, fitter: Fitter, settings: dict[str, dict[str, Any]], seed: int = 0,
                    nuts: Mapping[str, int] | None = None,
                    truth: dict[str, np.ndarray] | None = None,
-                   progress: bool = False, design_seed: int | None = None) -> dict[str, Any]:
+                   progress: bool = False, design_seed: int | None = None,
+                   side: SideProcess | None = None) -> dict[str, Any]:
     """K-fold cross-validation by vehicle: every vehicle is held out once, and the scores
     pool every vehicle's held-out log-likelihood.  ``design_seed`` (default ``seed``) draws
-    the folds, ``seed`` seeds the fits."""
+    the folds, ``seed`` seeds the fits; ``side``: as in :func:`fit_models`."""
     b = check_bounds(bounds)
     frames = _frames_on(traj, b)
     vehicles = np.unique(frames["vehicle"].to_numpy())
@@ -331,7 +416,7 @@ def cross_validate(traj: pd.DataFrame, mdp: MDP, bounds: Any, names: Sequence[st
     for f in range(folds):
         _say(progress, f"evaluate: fold {f + 1} of {folds}")
         fits = fit_models(frames.loc[fold != f], mdp, b, names, fitter=fitter,
-                          settings=settings, seed=seed, nuts=nuts, progress=progress)
+                          settings=settings, seed=seed, nuts=nuts, progress=progress, side=side)
         for name, (ll, n) in per_vehicle(fits, frames.loc[fold == f], vehicles, truth).items():
             ll0, n0 = table.get(name, (0.0, 0.0))
             table[name] = (ll0 + ll, n0 + n)

@@ -19,7 +19,9 @@ and ``demo``).  Every result has the interface of :class:`~.result.Posterior`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -29,6 +31,7 @@ import numpy as np
 
 from mergeirl import provenance
 from mergeirl.errors import InputError
+from mergeirl.inference.backends import side_process
 from mergeirl.inference.options import (
     DEFAULT_METHOD,
     DEFAULT_MODEL,
@@ -48,7 +51,8 @@ def resolve(options: InferOptions | None = None, **overrides: Any) -> InferOptio
     ``seed`` or any option of the chosen method's record; an option of another method, or
     no option at all, raises InputError naming it."""
     base = options or InferOptions()
-    top: dict[str, Any] = {k: overrides.pop(k) for k in ("model", "method", "seed", "beside")
+    top: dict[str, Any] = {k: overrides.pop(k)
+                           for k in ("model", "method", "seed", "beside", "second_process")
                            if k in overrides}
     opts = InferOptions.make(top, base=base)
     if overrides:
@@ -160,20 +164,35 @@ def infer_run(run: Path | str, options: InferOptions | None = None, *, progress:
             opts.structured, phi=disp["phi"]))
         extra["dispersion"] = disp
     beside: dict[str, Any] = {}
-    for name in opts.beside_models():
-        # fitted first, so that the main model's posterior is the one written last
-        b_opts = dataclasses.replace(opts, model=name, method="mcmc", beside="")
-        if name == "thesis":
-            b_opts = dataclasses.replace(b_opts, mcmc=dataclasses.replace(b_opts.mcmc,
-                                                                          compare=False))
-        b_res = fit(N, n_traj, mdp, b_opts, progress=progress)
+
+    def keep(name: str, b_res: Posterior) -> None:
         write_model_posterior(run, b_res, bounds=bounds, N=N)
         b_sum = b_res.summary()
         beside[name] = {k: b_sum.get(k) for k in ("method", "seconds", "warning", "diagnostics")}
+
+    b_opts: dict[str, InferOptions] = {}
+    for name in opts.beside_models():
+        o = dataclasses.replace(opts, model=name, method="mcmc", beside="")
+        if name == "thesis":
+            o = dataclasses.replace(o, mcmc=dataclasses.replace(o.mcmc, compare=False))
+        b_opts[name] = o
+    # likelihood weighting's threads take every core: the beside fits wait for it
+    side = side_process(opts.second_process and bool(b_opts) and opts.method == "mcmc")
+    with side or contextlib.nullcontext():
+        pending: dict[str, Any] = {}
+        for name, o in b_opts.items():
+            if side is not None:
+                if progress:
+                    sys.stderr.write(f"infer: fitting {name} beside, in a second process\n")
+                pending[name] = side.submit(fit, N, n_traj, mdp, o, progress=False)
+            else:  # fitted first, so that the main model's posterior is the one written last
+                keep(name, fit(N, n_traj, mdp, o, progress=progress))
+        result = fit(N, n_traj, mdp, opts, progress=progress, restart=restart,
+                     checkpoint=run / CHECKPOINT_NAME if opts.method == "lw" else None)
+        for name, handle in pending.items():
+            keep(name, handle.result())
     if beside:
-        extra["beside"] = beside
-    result = fit(N, n_traj, mdp, opts, progress=progress, restart=restart,
-                 checkpoint=run / CHECKPOINT_NAME if opts.method == "lw" else None)
+        extra["beside"] = {name: beside[name] for name in b_opts}
     cheap = compare_options(opts)
     if cheap is not None:
         t0 = time.perf_counter()

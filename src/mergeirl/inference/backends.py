@@ -15,6 +15,10 @@ results as they come gets the same numbers on every backend:
 with numpy arrays and plain values.  A bounded number of pieces is in flight at a time, so
 memory does not grow with ``n``.  A progress bar (tqdm, to stderr) shows the rate and the
 time left; ``sizes`` gives each piece's weight in the bar's ``unit`` (e.g. samples).
+
+:class:`SideProcess` is another kind of help: one spawned process that runs a whole fit (the
+thesis's model, say) while this process fits another, for the stages that fit several
+models one after another on a machine whose second core those fits leave idle.
 """
 
 from __future__ import annotations
@@ -144,3 +148,117 @@ def map_blocks(fn: Callable[[int], T], n: int, *, workers: int | None = None,
                 yield i, r
     finally:
         bar.close()
+
+
+# ------------------------------------------------------------------------------------------
+# a second process for a whole fit that can run while this process fits another
+
+
+# BLAS / OpenMP thread counts change the float reductions, so the worker must start with this
+# process's: their values when the package was imported (a Dask LocalCluster sets them to 1
+# in this process's environment for its own workers, after this process's libraries read them)
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+_THREAD_ENV = {k: os.environ.get(k) for k in THREAD_VARS}
+
+
+def _set_env(values: dict[str, str | None]) -> None:
+    for key, value in values.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
+class SideProcess:
+    """One spawned worker process that runs whole calls (fits) while this process goes on.
+
+    ``submit(fn, *args, **kwargs)`` returns a :class:`concurrent.futures.Future` whose
+    ``result()`` waits for the call (errors raised by ``fn``, or the worker's death, are
+    raised there); calls run one after another in submission order.  Nothing about a call's
+    numbers depends on where it ran: a fit is seeded by its own options, and JAX's caches
+    never carry numbers from one fit to the next.  ``fn`` must be importable from the
+    package (the worker never imports the caller's ``__main__``, so a script without an
+    ``if __name__ == "__main__"`` guard is safe), and with the BLAS thread settings this
+    process started with (:data:`THREAD_VARS`).  As a context manager: leaving the block
+    normally waits for the worker and closes it; leaving it by an exception (Ctrl-C
+    included) terminates it.  The worker's JAX compilation cache is a folder of this
+    object's, removed on exit (a spawned worker leaves without running ``atexit``), unless
+    ``MERGEIRL_JAX_CACHE`` names one.
+    """
+
+    def __init__(self) -> None:
+        import multiprocessing
+        import tempfile
+        import types
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._cache = None if os.environ.get("MERGEIRL_JAX_CACHE") else \
+            tempfile.mkdtemp(prefix="mergeirl-jax-side-")
+        self._pool = ProcessPoolExecutor(max_workers=1, initializer=_side_init,
+                                         initargs=(self._cache,),
+                                         mp_context=multiprocessing.get_context("spawn"))
+        # The worker starts with the first call.  Spawn would run the caller's main module
+        # again in it (an unguarded script would start its own work there); the calls are
+        # the package's, so the worker starts with a main module of its own.
+        main = sys.modules.get("__main__")
+        now = {k: os.environ.get(k) for k in THREAD_VARS}
+        sys.modules["__main__"] = types.ModuleType("__main__")
+        _set_env(_THREAD_ENV)
+        try:
+            self._pool.submit(int)
+        finally:
+            _set_env(now)
+            if main is not None:
+                sys.modules["__main__"] = main
+
+    def submit(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> Future:
+        return self._pool.submit(fn, *args, **kwargs)
+
+    def close(self, *, terminate: bool = False) -> None:
+        import shutil
+
+        if terminate:
+            stop = getattr(self._pool, "terminate_workers", None)  # Python 3.14
+            if stop is not None:
+                stop()
+            else:
+                for proc in list(getattr(self._pool, "_processes", {}).values()):
+                    proc.terminate()
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        else:
+            self._pool.shutdown(wait=True)
+        if self._cache:
+            shutil.rmtree(self._cache, ignore_errors=True)
+
+    def __enter__(self) -> SideProcess:
+        return self
+
+    def __exit__(self, exc_type: Any, *_: Any) -> None:
+        self.close(terminate=exc_type is not None)
+
+
+def _side_init(cache: str | None) -> None:
+    if cache:
+        os.environ["MERGEIRL_JAX_CACHE"] = cache
+
+
+class _Now:
+    """What :func:`submit` returns without a side process: the call, made at ``result()``."""
+
+    def __init__(self, fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]):
+        self._call = (fn, args, kwargs)
+
+    def result(self) -> Any:
+        fn, args, kwargs = self._call
+        return fn(*args, **kwargs)
+
+
+def side_process(enabled: bool = True) -> SideProcess | None:
+    """A :class:`SideProcess` where ``enabled`` and this process may use two cores, else
+    None (:func:`submit` then runs each call in this process when its result is asked for)."""
+    return SideProcess() if enabled and available_cores() >= 2 else None
+
+
+def submit(side: SideProcess | None, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``fn(*args, **kwargs)`` in ``side`` (started now), or in this process at ``result()``."""
+    return _Now(fn, args, kwargs) if side is None else side.submit(fn, *args, **kwargs)

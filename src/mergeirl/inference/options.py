@@ -250,6 +250,9 @@ class InferOptions(Options):
                          help="also fit these models (by NUTS) to the same sections, for the "
                               "report's side-by-side comparison; posterior.npz stays the main "
                               "model's")
+    second_process: bool = option(True, help="fit the beside models in a second process while "
+                                             "the main one is fitted (the same numbers; needs "
+                                             "two cores)")
 
     def check(self) -> None:
         if self.method == "lw" and self.model == "structured":
