@@ -20,7 +20,6 @@ from mergeirl.inference.backends import (
     backend_name,
     map_blocks,
     side_process,
-    submit,
 )
 
 
@@ -115,12 +114,6 @@ def test_side_process_runs_calls_elsewhere_and_raises_their_errors(monkeypatch) 
     with SideProcess() as side:
         assert side.submit(os.getenv, "OPENBLAS_NUM_THREADS").result(timeout=60) is None
     assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
-    # without a side process the call is made here, when its result is asked for
-    calls: list[int] = []
-    later = submit(None, calls.append, 1)
-    assert calls == []
-    later.result()
-    assert calls == [1]
     assert side_process(False) is None
 
 

@@ -39,9 +39,6 @@ from mergeirl.errors import InputError
 from mergeirl.generalise import DEFAULT_MODELS, MODELS, parse_models
 from mergeirl.io import read_json, write_json
 from mergeirl.mdp import MDP
-
-if TYPE_CHECKING:
-    from mergeirl.inference.backends import SideProcess
 from mergeirl.options import OptionError, Options, option
 from mergeirl.runfolder import (
     EVALUATION_JSON,
@@ -54,6 +51,9 @@ from mergeirl.runfolder import (
 )
 from mergeirl.scoring import policy_error  # noqa: F401 (re-exported)
 from mergeirl.sections import find_bounds
+
+if TYPE_CHECKING:
+    from mergeirl.inference.backends import SideProcess
 
 # heldout_split and score_policy live in tasks (inference's model comparison uses them too)
 from mergeirl.tasks import (  # noqa: F401
@@ -244,13 +244,19 @@ def evaluate(traj: pd.DataFrame, mdp: MDP, bounds: Any, *, truth: dict[str, np.n
             **bound_error(b, truth["bounds"]),
         }
     if compare_models:
-        out.update(_comparison(train, test, traj, mdp, b, compare_models, fitter=fitter,
-                               method=method, model=model, model_note=model_note,
-                               fit_options=fit_options,
-                               settings=settings or {}, truth=truth, folds=folds, curve=curve,
-                               unseen=unseen, calibrate=calibrate, nuts=refit,
-                               seed=int(fit_options.get("seed", 0)), split_seed=split_seed,
-                               progress=progress, second_process=second_process))
+        from mergeirl.generalise import SIDE_ENTRIES
+        from mergeirl.inference.backends import side_process
+
+        names = parse_models(compare_models)
+        side = side_process(second_process and any(n in SIDE_ENTRIES for n in names))
+        with side or contextlib.nullcontext():
+            out.update(_comparison(train, test, traj, mdp, b, names, fitter=fitter,
+                                   method=method, model=model, model_note=model_note,
+                                   fit_options=fit_options,
+                                   settings=settings or {}, truth=truth, folds=folds,
+                                   curve=curve, unseen=unseen, calibrate=calibrate, nuts=refit,
+                                   seed=int(fit_options.get("seed", 0)),
+                                   split_seed=split_seed, progress=progress, side=side))
     return out
 
 
@@ -282,32 +288,13 @@ def _comparison(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp
                 fit_options: dict[str, Any], settings: dict[str, dict[str, Any]],
                 truth: dict[str, np.ndarray] | None, folds: int, curve: bool, unseen: bool,
                 calibrate: bool, nuts: dict[str, int], seed: int, split_seed: int,
-                progress: bool, second_process: bool = False) -> dict[str, Any]:
-    """The blocks ``cv``, ``curve``, ``unseen_cells`` and ``calibration`` (issue 15)."""
-    from mergeirl import generalise as gen
-    from mergeirl.inference.backends import side_process
-
-    names = gen.parse_models(names)
-    thesis = any(gen.IRL.get(n, ("", "", {}))[:2] == ("thesis", "mcmc") for n in names)
-    side = side_process(second_process and thesis)
-    with side or contextlib.nullcontext():
-        return _compare(train, test, traj, mdp, b, names, fitter=fitter, method=method,
-                        model=model, model_note=model_note, fit_options=fit_options,
-                        settings=settings, truth=truth, folds=folds, curve=curve, unseen=unseen,
-                        calibrate=calibrate, nuts=nuts, seed=seed, split_seed=split_seed,
-                        progress=progress, side=side)
-
-
-def _compare(train: pd.DataFrame, test: pd.DataFrame, traj: pd.DataFrame, mdp: MDP,
-             b: np.ndarray, names: tuple[str, ...], *, fitter: Fitter, method: str, model: Any,
-             model_note: dict[str, Any], fit_options: dict[str, Any],
-             settings: dict[str, dict[str, Any]], truth: dict[str, np.ndarray] | None,
-             folds: int, curve: bool, unseen: bool, calibrate: bool, nuts: dict[str, int],
-             seed: int, split_seed: int, progress: bool, side: SideProcess | None
-             ) -> dict[str, Any]:
+                progress: bool, side: SideProcess | None = None) -> dict[str, Any]:
+    """The blocks ``cv``, ``curve``, ``unseen_cells`` and ``calibration`` (issue 15); the
+    thesis's fits in ``side`` where given."""
     from mergeirl import generalise as gen
     from mergeirl import scoring
 
+    names = gen.parse_models(names)
     settings = dict(settings)
     run_entry = _entry_of(fit_options, method)
     if run_entry is not None:

@@ -56,6 +56,9 @@ IRL = {"structured": ("structured", "mcmc", {}),
        "thesis": ("thesis", "mcmc", {}),
        "thesis_lw": ("thesis", "lw", {})}
 LOO_DRAWS = 250  # per chain, for PSIS-LOO by vehicle
+#: the entries a side process fits (:func:`submit_side`): the thesis's NUTS, single-threaded
+SIDE_ENTRIES = tuple(name for name, (model, method, _) in IRL.items()
+                     if (model, method) == ("thesis", "mcmc"))
 
 
 def parse_models(text: str | Sequence[str]) -> tuple[str, ...]:
@@ -223,17 +226,15 @@ def submit_side(side: SideProcess | None, train: pd.DataFrame, mdp: MDP, bounds:
                 reuse: dict[str, Fitted] | None = None) -> dict[str, Pending]:
     """Start the thesis's NUTS fits among ``names`` on ``train`` in ``side`` (none without
     one), for :func:`fit_models`'s ``pending``: they run while this process works on."""
-    if side is None:
+    names = [n for n in names if n in SIDE_ENTRIES and not (reuse and n in reuse)]
+    if side is None or not names:
         return {}
-    b = check_bounds(bounds)
+    N, n_traj = task_counts(train, check_bounds(bounds), mdp.n_states, mdp.n_actions)
     out: dict[str, Pending] = {}
     for name in names:
-        if IRL.get(name, ("", "", {}))[:2] != ("thesis", "mcmc") or (reuse and name in reuse):
-            continue
         model, method, opts = irl_options(name, settings, nuts)
         _say(progress, f"evaluate: fitting {name} ({model}, {method}) on "
                        f"{train['vehicle'].nunique()} vehicles, in a second process")
-        N, n_traj = task_counts(train, b, mdp.n_states, mdp.n_actions)
         out[name] = (side.submit(fit_counts, fitter, model, method, N, n_traj, mdp, opts,
                                  seed=seed, progress=False), time.perf_counter())
     return out

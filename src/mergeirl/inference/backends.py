@@ -178,8 +178,8 @@ class SideProcess:
     numbers depends on where it ran: a fit is seeded by its own options, and JAX's caches
     never carry numbers from one fit to the next.  ``fn`` must be importable from the
     package (the worker never imports the caller's ``__main__``, so a script without an
-    ``if __name__ == "__main__"`` guard is safe), and with the BLAS thread settings this
-    process started with (:data:`THREAD_VARS`).  As a context manager: leaving the block
+    ``if __name__ == "__main__"`` guard is safe); the worker starts with the BLAS thread
+    settings this process started with (:data:`THREAD_VARS`).  As a context manager: leaving the block
     normally waits for the worker and closes it; leaving it by an exception (Ctrl-C
     included) terminates it.  The worker's JAX compilation cache is a folder of this
     object's, removed on exit (a spawned worker leaves without running ``atexit``), unless
@@ -242,23 +242,7 @@ def _side_init(cache: str | None) -> None:
         os.environ["MERGEIRL_JAX_CACHE"] = cache
 
 
-class _Now:
-    """What :func:`submit` returns without a side process: the call, made at ``result()``."""
-
-    def __init__(self, fn: Callable[..., Any], args: tuple[Any, ...], kwargs: dict[str, Any]):
-        self._call = (fn, args, kwargs)
-
-    def result(self) -> Any:
-        fn, args, kwargs = self._call
-        return fn(*args, **kwargs)
-
-
 def side_process(enabled: bool = True) -> SideProcess | None:
     """A :class:`SideProcess` where ``enabled`` and this process may use two cores, else
-    None (:func:`submit` then runs each call in this process when its result is asked for)."""
+    None (the caller then fits everything itself)."""
     return SideProcess() if enabled and available_cores() >= 2 else None
-
-
-def submit(side: SideProcess | None, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
-    """``fn(*args, **kwargs)`` in ``side`` (started now), or in this process at ``result()``."""
-    return _Now(fn, args, kwargs) if side is None else side.submit(fn, *args, **kwargs)
