@@ -221,3 +221,25 @@ def test_the_thesis_fitted_in_a_second_process_gives_the_same_numbers(run):
     assert there["thesis"].draws.shape == (2, 15, 2, mdp.n_states, mdp.n_actions)
     assert np.array_equal(there["thesis"].draws, here["thesis"].draws)
     assert there["thesis"].info["diagnostics"] == here["thesis"].info["diagnostics"]
+
+
+@pytest.mark.slow
+def test_the_thesis_chains_give_the_same_draws_here_and_on_dask_workers(run):
+    """The thesis's likelihood calls numpy inside every NUTS step; its chains run with BLAS
+    held to one thread, as on a Dask worker, so that where they run does not change a draw
+    (with the process's own two BLAS threads the two differed within these 30 steps)."""
+    pytest.importorskip("dask.distributed")
+    from mergeirl.inference import fit
+    from mergeirl.runfolder import load_mdp, load_trajectories
+    from mergeirl.tasks import task_counts
+
+    path, _, _ = run
+    traj, mdp = load_trajectories(path), load_mdp(path)
+    N, n_traj = task_counts(traj, [[0.0, 600.0], [600.0, 1200.0]], mdp.n_states, mdp.n_actions)
+    kw = {"method": "mcmc", "model": "thesis", "chains": 2, "warmup": 20, "draws": 10,
+          "max_tree_depth": 3, "seed": 5, "compare": False, "progress": False}
+    here = fit(N, n_traj, mdp, **kw)
+    there = fit(N, n_traj, mdp, workers=2, **kw)
+    assert here.policy_draws.shape[:2] == (2, 10)
+    assert np.array_equal(here.policy_draws, there.policy_draws)
+    assert np.array_equal(here.policy, there.policy)

@@ -154,9 +154,11 @@ def map_blocks(fn: Callable[[int], T], n: int, *, workers: int | None = None,
 # a second process for a whole fit that can run while this process fits another
 
 
-# BLAS / OpenMP thread counts change the float reductions, so the worker must start with this
-# process's: their values when the package was imported (a Dask LocalCluster sets them to 1
-# in this process's environment for its own workers, after this process's libraries read them)
+# BLAS / OpenMP thread counts change the float reductions of a fit's preparation (its NUTS
+# chains hold BLAS to one thread themselves: nuts.CHAIN_BLAS_THREADS), so the worker must
+# start with this process's: their values when the package was imported (a Dask LocalCluster
+# sets them to 1 in this process's environment for its own workers, after this process's
+# libraries read them)
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _THREAD_ENV = {k: os.environ.get(k) for k in THREAD_VARS}
 

@@ -12,7 +12,13 @@ Dask cluster or a remote one, and returns :class:`Draws`: every
 quantity the model's ``derive`` computes, per chain and draw, and NUTS's statistics.  Each
 chain depends only on ``(seed, chain)``: its start is drawn from
 ``SeedSequence(seed, spawn_key=(chain, 1))`` and its NUTS key from :func:`chain_seed`, so the
-same seed gives the same draws whatever runs them.  Adding a model needs no edit here.
+same seed gives the same draws whatever runs them.  A chain runs with the BLAS libraries
+(numpy's and scipy's OpenBLAS, MKL) held to one thread (:data:`CHAIN_BLAS_THREADS`, through
+threadpoolctl): a potential that calls numpy (the thesis's likelihood callbacks) rounds
+differently with more threads, and NUTS's trajectories amplify a last-bit difference into
+other draws, so without the limit a chain's draws would depend on the machine's cores and
+on whether it ran here or on a Dask worker (whose nanny starts it with one).  Adding a model
+needs no edit here.
 
 References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS (Phan et al.
 2019); blackjax's model/kernel split (Cabezas et al. 2024).
@@ -31,6 +37,8 @@ from typing import Any
 import numpy as np
 
 # NUTS's per-draw statistics kept for the diagnostics (numpyro's extra fields).
+# BLAS threads while a chain runs (module docstring): one, as on a Dask worker
+CHAIN_BLAS_THREADS = 1
 STAT_FIELDS = ("accept_prob", "diverging", "num_steps", "adapt_state.step_size", "energy")
 
 
@@ -174,7 +182,19 @@ def run_chains(n: int, *, build: Callable[[Any, Any], Density], data: Any, optio
 
 def _chains(build: Callable[[Any, Any], Density], data: Any, options: Any, chains: list[int],
             settings: NUTSSettings, seed: int, progress: bool) -> list[dict[str, Any]]:
-    """The given chains of ``build(data, options)`` through one numpyro MCMC (sequential)."""
+    """The given chains of ``build(data, options)`` through one numpyro MCMC (sequential),
+    with BLAS held to :data:`CHAIN_BLAS_THREADS` threads (restored after)."""
+    import scipy.linalg  # noqa: F401  (scipy's OpenBLAS, numba's too: loaded before the limit)
+    from threadpoolctl import threadpool_limits
+
+    # threadpoolctl limits the libraries loaded when the block starts
+    with threadpool_limits(limits=CHAIN_BLAS_THREADS, user_api="blas"):
+        return _chains_here(build, data, options, chains, settings, seed, progress)
+
+
+def _chains_here(build: Callable[[Any, Any], Density], data: Any, options: Any,
+                 chains: list[int], settings: NUTSSettings, seed: int, progress: bool
+                 ) -> list[dict[str, Any]]:
     jax = jax_cpu()  # before the model is built: its arrays must be made in double precision
     import jax.numpy as jnp
     from numpyro.infer import MCMC, NUTS
