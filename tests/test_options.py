@@ -163,3 +163,21 @@ def test_the_whitened_structured_chart_samples_with_the_identity_mass_matrix():
     assert StructuredOptions(scales="sample", action_prior="exchangeable"
                              ).nuts_settings().adapt_mass is True
     assert MCMCOptions().nuts_settings().adapt_mass is True
+
+
+def test_a_switchs_help_says_which_way_its_flag_turns_it(capsys):
+    """A boolean option has one flag: its help says the option is on (or off) by default and
+    that the flag turns it off (or on), never "(default True)" beside a --no- flag."""
+    for command in ("infer", "evaluate"):
+        with pytest.raises(SystemExit):
+            cli_main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert "(default True)" not in text and "(default False)" not in text
+        assert "(default )" not in text
+        assert "--no-second-process fit" in text and "(on by default; this flag turns it off)" in text
+    with pytest.raises(SystemExit):
+        cli_main(["infer", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(off by default; this flag turns it on)" in text  # --c-free
+    assert "main model's (default none)" in text  # --beside, an empty default
+    assert "--divide lw, mcmc:" in text and "(default lw True, mcmc False)" in text

@@ -1,4 +1,6 @@
-"""The run configuration: one TOML file whose every default is the thesis's.
+"""The run configuration: one TOML file whose defaults are the thesis's settings (its state
+space, transition samples, section thresholds, prior and sampler), with the structured
+reward model (``infer.model = "structured"``; ``"thesis"`` for the thesis's).
 
 Tables (each optional in a user's file; a missing key takes its default), one per stage,
 each the TOML form of that stage's options record (:mod:`mergeirl.options`), the single
@@ -9,10 +11,12 @@ source of its defaults, its command-line flags and its validation:
   action) for the transition model (Fig 2.5), discount 0.99.
 * ``[sections]`` -- :class:`~mergeirl.sections.SectionsOptions`: split-and-merge
   clustering (Ch. 3): atoms of 2.5 ft, epsilon 0.2, delta 0.32.
-* ``[infer]`` -- :class:`~mergeirl.inference.options.InferOptions`: the method (``mcmc``,
-  NUTS over log-Gamma rewards, by default; ``lw`` the thesis's likelihood weighting) and the
-  seed, with one sub-table per method, ``[infer.lw]`` (500,000 prior samples, likelihood
-  divided by N_m: Figs 4.4-4.6) and ``[infer.mcmc]``.
+* ``[infer]`` -- :class:`~mergeirl.inference.options.InferOptions`: the model
+  (``structured`` by default, ``thesis``), the method (``mcmc``, NUTS, by default; ``lw``
+  the thesis's likelihood weighting, which fits the thesis's model) and the seed, with one
+  sub-table per method and model, ``[infer.lw]`` (500,000 prior samples, likelihood
+  divided by N_m: Figs 4.4-4.6), ``[infer.mcmc]`` (the thesis's model by NUTS) and
+  ``[infer.structured]``.
 * ``[evaluate]`` -- :class:`~mergeirl.evaluate.EvaluateOptions`: the held-out split (a
   fifth of the vehicles, seeded) and an optional ``truth`` file (a simulator's
   ``truth.json``).
@@ -74,12 +78,12 @@ RECORDS: dict[str, type[Options]] = Config.nested()
 #: The tables whose ``seed`` :func:`set_seed` sets.
 SEEDED = ("extract", "sections", "infer", "evaluate")
 
-# The thesis's defaults, in TOML form: the records' defaults.
+# The defaults, in TOML form: the records' defaults.
 DEFAULTS: dict[str, Any] = Config().to_table()
 
 
 def defaults() -> dict[str, Any]:
-    """A fresh copy of the thesis's defaults."""
+    """A fresh copy of the defaults (:data:`DEFAULTS`)."""
     return copy.deepcopy(DEFAULTS)
 
 

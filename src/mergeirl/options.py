@@ -209,17 +209,16 @@ class Options:
                 continue
             flag = cls.flag_of(f.name)
             default = f.default
-            shown = "unset" if default is None else default
-            help_text = f"{prefix}{f.metadata['help']} (default {shown})"
             if tp is bool:
                 if default:
                     neg = flag if flag.startswith("--no-") else "--no-" + flag[2:]
                     parser.add_argument(neg, dest=f.name, action="store_const", const=False,
-                                        default=None, help=help_text)
+                                        default=None, help=_switch_help(prefix, f, True))
                 else:
                     parser.add_argument(flag, dest=f.name, action="store_const", const=True,
-                                        default=None, help=help_text)
+                                        default=None, help=_switch_help(prefix, f, False))
                 continue
+            help_text = f"{prefix}{f.metadata['help']} (default {_shown(default)})"
             _value_flag(parser, flag, f, tp, help_text)
 
     @classmethod
@@ -290,6 +289,22 @@ def _parser_for(flag: str, tp: Any) -> Callable[[str], Any]:
     return parse
 
 
+def _shown(default: Any) -> str:
+    """A default as a flag's help shows it."""
+    if default is None:
+        return "unset"
+    return "none" if default == "" else str(default)
+
+
+def _switch_help(prefix: str, f: dataclasses.Field, on: bool,  # type: ignore[type-arg]
+                 text: str | None = None) -> str:
+    """The help of a boolean option's one flag: ``--no-X`` turns off what is on by default,
+    ``--X`` turns on what is off."""
+    what = f.metadata["help"] if text is None else text
+    return f"{prefix}{what} (on by default; this flag turns it off)" if on else \
+        f"{prefix}{what} (off by default; this flag turns it on)"
+
+
 def add_union_arguments(parser: argparse.ArgumentParser | Any,
                         records: Mapping[str, type[Options]]) -> dict[str, set[str]]:
     """Flags for the options of several records at once (e.g. one per method), each flag
@@ -312,7 +327,7 @@ def add_union_arguments(parser: argparse.ArgumentParser | Any,
         labels = [lb for lb in records if lb in users[name]]
         prefix = "" if len(labels) == len(records) else ", ".join(labels) + ": "
         values = {lb: getattr(records[lb](), name) for lb in labels}
-        values = {lb: "unset" if v is None else v for lb, v in values.items()}
+        values = {lb: _shown(v) for lb, v in values.items()}
         shown = (str(next(iter(values.values()))) if len(set(map(str, values.values()))) == 1
                  else ", ".join(f"{lb} {v}" for lb, v in values.items()))
         help_text = f.metadata["help"]
@@ -321,6 +336,12 @@ def add_union_arguments(parser: argparse.ArgumentParser | Any,
                 help_text = help_text[len(lb) + 2:]
         help_text = f"{prefix}{help_text} (default {shown})"
         flag = cls.flag_of(name)
+        if tp is bool and len(defaults[name]) == 1:  # one flag, as in Options.add_arguments
+            on = True in defaults[name]
+            text = _switch_help(prefix, f, on, help_text[len(prefix):help_text.rfind(" (default")])
+            parser.add_argument("--no-" + flag[2:] if on else flag, dest=name,
+                                action="store_const", const=not on, default=None, help=text)
+            continue
         if tp is bool:
             group = parser.add_mutually_exclusive_group()
             if False in defaults[name]:

@@ -1,7 +1,8 @@
 """From files to findings in one call: extract, sections, infer, evaluate and report.
 
 :func:`run_pipeline` runs the stages in order on one run folder with one resolved
-configuration (:mod:`mergeirl.config`, every default the thesis's) and writes that
+configuration (:mod:`mergeirl.config`: the thesis's settings, the structured reward model)
+and writes that
 configuration into the folder as ``config.toml``.  :func:`demo` first simulates the
 default synthetic traffic (three sections with known rewards, :mod:`mergeirl.simulate`)
 into ``RUN/data`` and then runs the pipeline on it, with the simulator's truth given to
@@ -86,7 +87,7 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
     """Run every stage on NGSIM ``inputs`` into the run folder ``run``, as make would.
 
     ``config`` is a resolved configuration (:func:`mergeirl.config.load_config`; default:
-    the thesis's).  Every stage's options are validated before anything is written.  A
+    :func:`mergeirl.config.defaults`).  Every stage's options are validated before anything is written.  A
     stage whose outputs are in the folder unchanged and whose recorded inputs (content
     hashes) and settings are this call's is skipped (printed as such, see
     :func:`mergeirl.provenance.up_to_date`); the others run, in order, each atomically.

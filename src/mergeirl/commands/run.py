@@ -8,7 +8,8 @@ from pathlib import Path
 
 from mergeirl.errors import InputError
 
-HELP = ("run every stage on NGSIM files with one TOML config (defaults: the thesis's); "
+HELP = ("run every stage on NGSIM files with one TOML config (defaults: the thesis's "
+        "settings, with the structured reward model; --model thesis for the thesis's); "
         "stages whose inputs and settings are unchanged are skipped, as make would")
 
 
@@ -22,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="TOML config ([extract], [sections], [infer], [evaluate], [report]); "
                              "the resolved one is written to DIR/config.toml")
     parser.add_argument("--model", choices=MODELS, default=None,
-                        help="reward model (default: the config's, thesis)")
+                        help="reward model (default: the config's, structured)")
     parser.add_argument("--method", choices=METHODS, default=None,
                         help="inference method (default: the config's, mcmc)")
     parser.add_argument("--seed", type=int, default=None,
