@@ -224,11 +224,13 @@ def test_the_thesis_fitted_in_a_second_process_gives_the_same_numbers(run):
 
 
 @pytest.mark.slow
-def test_the_thesis_chains_give_the_same_draws_here_and_on_dask_workers(run):
-    """The thesis's likelihood calls numpy inside every NUTS step; its chains run with BLAS
-    held to one thread, as on a Dask worker, so that where they run does not change a draw
-    (with the process's own two BLAS threads the two differed within these 30 steps)."""
-    pytest.importorskip("dask.distributed")
+def test_the_thesis_chains_draw_the_same_whatever_blas_threads_the_process_has(run):
+    """The thesis's likelihood calls numpy inside every NUTS step; its chains hold BLAS to one
+    thread, so that a process with two BLAS threads (this machine's) and one with one (a Dask
+    worker's: its nanny sets OPENBLAS_NUM_THREADS=1) draw the same (without the limit the two
+    differed within these 30 steps, and --workers 2 changed the demo's thesis fit)."""
+    from threadpoolctl import threadpool_limits
+
     from mergeirl.inference import fit
     from mergeirl.runfolder import load_mdp, load_trajectories
     from mergeirl.tasks import task_counts
@@ -238,8 +240,10 @@ def test_the_thesis_chains_give_the_same_draws_here_and_on_dask_workers(run):
     N, n_traj = task_counts(traj, [[0.0, 600.0], [600.0, 1200.0]], mdp.n_states, mdp.n_actions)
     kw = {"method": "mcmc", "model": "thesis", "chains": 2, "warmup": 20, "draws": 10,
           "max_tree_depth": 3, "seed": 5, "compare": False, "progress": False}
-    here = fit(N, n_traj, mdp, **kw)
-    there = fit(N, n_traj, mdp, workers=2, **kw)
-    assert here.policy_draws.shape[:2] == (2, 10)
-    assert np.array_equal(here.policy_draws, there.policy_draws)
-    assert np.array_equal(here.policy, there.policy)
+    fits = []
+    for threads in (2, 1):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            fits.append(fit(N, n_traj, mdp, **kw))
+    assert fits[0].policy_draws.shape[:2] == (2, 10)
+    assert np.array_equal(fits[0].policy_draws, fits[1].policy_draws)
+    assert np.array_equal(fits[0].policy, fits[1].policy)
