@@ -378,33 +378,33 @@ def test_only_the_thesis_nuts_runs_the_model_comparison():
     assert compare_options(resolve(model="structured")) is None
 
 
-def blas_build(data, options):
-    """A Gaussian whose derive records how many threads BLAS may use while the chain runs."""
+def _blas_threads() -> int:
     from threadpoolctl import threadpool_info
 
+    return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+
+
+def blas_build(data, options):
+    """A Gaussian whose derive records how many threads BLAS may use while the chain runs."""
     density = gaussian_build(data, options)
 
     def derive(samples):
         out = density.derive(samples)
-        threads = max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
-        return {**out, "blas_threads": np.full(len(out["x"]), threads)}
+        return {**out, "blas_threads": np.full(len(out["x"]), _blas_threads())}
 
     return nuts.Density(potential=density.potential, init=density.init, derive=derive,
                         scale_names=density.scale_names)
 
 
 def test_chains_run_with_one_blas_thread_and_give_the_threads_back():
-    from threadpoolctl import threadpool_info, threadpool_limits
-
-    def blas_threads():
-        return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    from threadpoolctl import threadpool_limits
 
     data = {"mu": np.array([0.0, 1.0]), "sd": np.array([1.0, 0.3])}
     settings = nuts.NUTSSettings(chains=2, warmup=10, draws=5, max_tree_depth=2)
     with threadpool_limits(limits=2, user_api="blas"):  # as on a machine with two cores
-        before = blas_threads()
+        before = _blas_threads()
         d = nuts.sample(blas_build, data, None, settings, seed=1, progress=False)
-        after = blas_threads()
+        after = _blas_threads()
     assert nuts.CHAIN_BLAS_THREADS == 1
     assert np.all(d.values["blas_threads"] == 1)
     assert after == before

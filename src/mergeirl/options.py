@@ -330,17 +330,17 @@ def add_union_arguments(parser: argparse.ArgumentParser | Any,
         values = {lb: _shown(v) for lb, v in values.items()}
         shown = (str(next(iter(values.values()))) if len(set(map(str, values.values()))) == 1
                  else ", ".join(f"{lb} {v}" for lb, v in values.items()))
-        help_text = f.metadata["help"]
+        what = f.metadata["help"]
         for lb in labels:  # a record's own prefix ("lw: ...") is replaced by the union's
-            if help_text.startswith(f"{lb}: "):
-                help_text = help_text[len(lb) + 2:]
-        help_text = f"{prefix}{help_text} (default {shown})"
+            if what.startswith(f"{lb}: "):
+                what = what[len(lb) + 2:]
+        help_text = f"{prefix}{what} (default {shown})"
         flag = cls.flag_of(name)
         if tp is bool and len(defaults[name]) == 1:  # one flag, as in Options.add_arguments
             on = True in defaults[name]
-            text = _switch_help(prefix, f, on, help_text[len(prefix):help_text.rfind(" (default")])
             parser.add_argument("--no-" + flag[2:] if on else flag, dest=name,
-                                action="store_const", const=not on, default=None, help=text)
+                                action="store_const", const=not on, default=None,
+                                help=_switch_help(prefix, f, on, what))
             continue
         if tp is bool:
             group = parser.add_mutually_exclusive_group()

@@ -2,11 +2,10 @@
 
 :func:`run_pipeline` runs the stages in order on one run folder with one resolved
 configuration (:mod:`mergeirl.config`: the thesis's settings, the structured reward model)
-and writes that
-configuration into the folder as ``config.toml``.  :func:`demo` first simulates the
-default synthetic traffic (three sections with known rewards, :mod:`mergeirl.simulate`)
-into ``RUN/data`` and then runs the pipeline on it, with the simulator's truth given to
-the evaluation.  Each stage prints one line with its timing (to stderr) beside its own
+and writes that configuration into the folder as ``config.toml``.  :func:`demo` first
+simulates the default synthetic traffic (three sections with known rewards,
+:mod:`mergeirl.simulate`) into ``RUN/data`` and then runs the pipeline on it, with the
+simulator's truth given to the evaluation.  Each stage prints one line with its timing (to stderr) beside its own
 progress bars.  As make would, a stage whose outputs are in the folder and whose recorded
 inputs and settings are the current ones is skipped, and says so
 (:func:`mergeirl.provenance.up_to_date`).
@@ -87,8 +86,8 @@ def run_pipeline(inputs: Sequence[Path | str], run: Path | str, config: dict[str
     """Run every stage on NGSIM ``inputs`` into the run folder ``run``, as make would.
 
     ``config`` is a resolved configuration (:func:`mergeirl.config.load_config`; default:
-    :func:`mergeirl.config.defaults`).  Every stage's options are validated before anything is written.  A
-    stage whose outputs are in the folder unchanged and whose recorded inputs (content
+    :func:`mergeirl.config.defaults`).  Every stage's options are validated before anything
+    is written.  A stage whose outputs are in the folder unchanged and whose recorded inputs (content
     hashes) and settings are this call's is skipped (printed as such, see
     :func:`mergeirl.provenance.up_to_date`); the others run, in order, each atomically.
     Returns ``{"run", "config", "extract", "sections", "infer", "evaluate", "report",

@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-# NUTS's per-draw statistics kept for the diagnostics (numpyro's extra fields).
 # BLAS threads while a chain runs (module docstring): one, as on a Dask worker
 CHAIN_BLAS_THREADS = 1
+# NUTS's per-draw statistics kept for the diagnostics (numpyro's extra fields).
 STAT_FIELDS = ("accept_prob", "diverging", "num_steps", "adapt_state.step_size", "energy")
 
 
