@@ -450,6 +450,42 @@ def test_empirical_bayes_keeps_the_degree_the_data_need_and_shrinks_the_other(de
     assert sc[f"tau_eta_{kept}"] > 2 * sc[f"tau_eta_{other}"], sc
 
 
+def test_prepare_gives_the_same_bits_whatever_blas_threads_the_process_has():
+    """Empirical Bayes and the whitening run with BLAS held to one thread
+    (``PREPARE_BLAS_THREADS``): on the thesis's 14 x 11 grid with 164 visited cells, a
+    process with two BLAS threads and one with one get the same scales, mode and whitening
+    to the last bit (without the limit the anisotropy differs in its 15th digit, and NUTS
+    would turn that into other draws; a one-core machine cannot tell the two apart)."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from mergeirl.statespace import THESIS_ACCEL_EDGES, THESIS_GAP_EDGES, THESIS_RELVEL_EDGES
+
+    ss = StateSpace(np.array(THESIS_GAP_EDGES), np.array(THESIS_RELVEL_EDGES),
+                    np.array(THESIS_ACCEL_EDGES))
+    S, A = ss.n_states, ss.n_actions
+    rng = np.random.default_rng(0)
+    T = np.zeros((S, A, S))
+    for s in range(S):
+        for a in range(A):
+            T[s, a, rng.choice(S, size=4, replace=False)] = rng.dirichlet(np.ones(4))
+    mdp = MDP(T=T, statespace=ss, gamma=0.9)
+    N = rng.multinomial(20, np.ones(A) / A, size=(2, S)).astype(np.float64)
+    N[rng.random((2, S)) > 0.5] = 0.0
+
+    def blas() -> list[int]:
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    out = []
+    for threads in (2, 1):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            before = blas()
+            out.append(st.prepare(N, np.ones(2), mdp, st.StructuredOptions()))
+            assert blas() == before  # the caller's threads come back
+    for key in ("scales", "anisotropy", "hstar", "M_white", "g", "Ftemp"):
+        np.testing.assert_array_equal(out[0][key], out[1][key], err_msg=key)
+    assert st.PREPARE_BLAS_THREADS == 1
+
+
 def test_prepare_refuses_scale_values_that_do_not_match_the_actions():
     mdp = tiny_mdp()
     with pytest.raises(InputError, match=r"scale_values: 6 numbers, this model has 8 scales "

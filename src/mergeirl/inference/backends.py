@@ -155,8 +155,9 @@ def map_blocks(fn: Callable[[int], T], n: int, *, workers: int | None = None,
 
 
 # BLAS / OpenMP thread counts change the float reductions of a fit's preparation (its NUTS
-# chains hold BLAS to one thread themselves: nuts.CHAIN_BLAS_THREADS), so the worker must
-# start with this process's: their values when the package was imported (a Dask LocalCluster
+# chains hold BLAS to one thread themselves, nuts.CHAIN_BLAS_THREADS, and so does the
+# structured model's prepare, structured.PREPARE_BLAS_THREADS; the thesis's prepare does
+# not), so the worker must start with this process's: their values when the package was imported (a Dask LocalCluster
 # sets them to 1 in this process's environment for its own workers, after this process's
 # libraries read them)
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")

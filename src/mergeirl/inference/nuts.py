@@ -26,11 +26,12 @@ References: Hoffman & Gelman (2014), *The No-U-Turn Sampler*; numpyro's NUTS (Ph
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -180,15 +181,23 @@ def run_chains(n: int, *, build: Callable[[Any, Any], Density], data: Any, optio
     return _chains(build, data, options, list(range(n)), settings, seed, progress)
 
 
-def _chains(build: Callable[[Any, Any], Density], data: Any, options: Any, chains: list[int],
-            settings: NUTSSettings, seed: int, progress: bool) -> list[dict[str, Any]]:
-    """The given chains of ``build(data, options)`` through one numpyro MCMC (sequential),
-    with BLAS held to :data:`CHAIN_BLAS_THREADS` threads (restored after)."""
+@contextlib.contextmanager
+def blas_threads(n: int = CHAIN_BLAS_THREADS) -> Iterator[None]:
+    """Hold every BLAS library loaded (numpy's and scipy's OpenBLAS, MKL) to ``n`` threads
+    inside the block, through threadpoolctl; the caller's settings come back after it."""
     import scipy.linalg  # noqa: F401  (scipy's OpenBLAS, numba's too: loaded before the limit)
     from threadpoolctl import threadpool_limits
 
     # threadpoolctl limits the libraries loaded when the block starts
-    with threadpool_limits(limits=CHAIN_BLAS_THREADS, user_api="blas"):
+    with threadpool_limits(limits=n, user_api="blas"):
+        yield
+
+
+def _chains(build: Callable[[Any, Any], Density], data: Any, options: Any, chains: list[int],
+            settings: NUTSSettings, seed: int, progress: bool) -> list[dict[str, Any]]:
+    """The given chains of ``build(data, options)`` through one numpyro MCMC (sequential),
+    with BLAS held to :data:`CHAIN_BLAS_THREADS` threads (restored after)."""
+    with blas_threads(CHAIN_BLAS_THREADS):
         return _chains_here(build, data, options, chains, settings, seed, progress)
 
 

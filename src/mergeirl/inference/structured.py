@@ -133,6 +133,13 @@ SCALE_NAMES = ("sigma_V", "tau_V", "sigma_eta", "tau_eta", "sigma_kappa", "tau_k
 EB_FTOL = 0.05  # nats of the Laplace log marginal: smaller gains do not move the policy
 EB_PATIENCE = 2  # iterations
 JITTER = 1e-10  # relative, added to diagonals whose Cholesky would be singular to round-off
+# BLAS threads of prepare (empirical Bayes, the whitening): one, as in the chains.  The
+# scales are then the same bits whatever the machine's cores (more threads round the
+# factorisations differently, and NUTS turns that into other draws); and on two cores it
+# is faster: numpy's and scipy's OpenBLAS each spin their idle threads for a while after a
+# call, and two libraries taking turns with two threads each fought for the cores (the
+# demo's prepare took 11.8 s, 9.4 s on one thread)
+PREPARE_BLAS_THREADS = 1
 # the grid's anisotropy rho (neighbours along gap agree rho times more than along relvel):
 # log rho ~ N(0, 2^2) when empirical Bayes chooses it, within [1/ANISOTROPY_MAX, ANISOTROPY_MAX]
 ANISOTROPY_PRIOR_SD = 2.0
@@ -403,11 +410,25 @@ def _blockdiag(F: np.ndarray) -> np.ndarray:
     return out
 
 
+def _potrf(A: np.ndarray) -> tuple[np.ndarray, int]:
+    # LAPACK on the Fortran-ordered view: A is symmetric, so A.T is A without the copy
+    # (numpy's cholesky, and scipy's on a C-ordered array, transpose a copy first: half
+    # or more of their time at the sizes of empirical Bayes)
+    At = A.T if A.flags.c_contiguous else A
+    return sla.lapack.dpotrf(At, lower=1, clean=1, overwrite_a=0)
+
+
 def _chol(A: np.ndarray) -> np.ndarray:
-    try:
-        return np.linalg.cholesky(A)
-    except np.linalg.LinAlgError:
-        return np.linalg.cholesky(A + JITTER * np.mean(np.diag(A)) * np.eye(A.shape[0]))
+    """Lower Cholesky factor of the symmetric positive-definite ``A`` (Fortran-ordered),
+    retried with a relative :data:`JITTER` on the diagonal where round-off makes it
+    singular."""
+    L, info = _potrf(A)
+    if info == 0:
+        return L
+    L, info = _potrf(A + JITTER * np.mean(np.diag(A)) * np.eye(A.shape[0]))
+    if info != 0:
+        raise np.linalg.LinAlgError("matrix is not positive definite")
+    return L
 
 
 def _chol_inverse(L: np.ndarray) -> np.ndarray:
@@ -426,10 +447,14 @@ def _sqrt_blocks(F: np.ndarray) -> np.ndarray:
 
 
 def _sandwich(Fh: np.ndarray, Sig: np.ndarray) -> np.ndarray:
-    """``I + Fh Sig Fh`` for block-diagonal Fh (C, K, K) and dense Sig (CK, CK)."""
+    """``I + Fh Sig Fh`` for block-diagonal Fh (C, K, K) (symmetric blocks) and symmetric
+    dense Sig (CK, CK)."""
     C, K, _ = Fh.shape
-    S4 = Sig.reshape(C, K, C, K)
-    B = np.einsum("ckl,cldm,dmn->ckdn", Fh, S4, Fh, optimize=True).reshape(C * K, C * K)
+    n = C * K
+    # two stacked products of the K-row blocks: P = Fh Sig, then Fh P^T = Fh Sig Fh (Sig and
+    # Fh symmetric); half the time of one four-index einsum, which copies its operands
+    P = np.matmul(Fh, Sig.reshape(C, K, n)).reshape(n, n)
+    B = np.matmul(Fh, P.T.reshape(C, K, n)).reshape(n, n)
     B[np.diag_indices_from(B)] += 1.0
     return B
 
@@ -661,6 +686,12 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
     ``ll_star`` (the tempered log-likelihood at h*).  With ``scales="sample"`` it returns
     the GMRF eigenbasis and T's sparse form instead (:func:`_prepare_sampled`).
     """
+    with nuts.blas_threads(PREPARE_BLAS_THREADS):
+        return _prepare(N, n_traj, mdp, options)
+
+
+def _prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions
+             ) -> dict[str, np.ndarray]:
     N, n_traj, T = _check(N, n_traj, mdp, options)
     M, S, A = N.shape
     K = A - 1
@@ -1037,7 +1068,8 @@ def laplace_policy(data: dict[str, np.ndarray], soft: bool = True) -> np.ndarray
     conditional mean ``W h*`` -- no sampling (the model comparison's cheap fit)."""
     M, S, A = data["N"].shape
     K = A - 1
-    rest, W, _ = conditional(data, mean_only=True)
+    with nuts.blas_threads(PREPARE_BLAS_THREADS):  # as prepare's (PREPARE_BLAS_THREADS)
+        rest, W, _ = conditional(data, mean_only=True)
     y = np.empty(M * S + M * S * K)
     y[M * S + data["vis"]] = data["hstar"]
     y[rest] = W @ data["hstar"]
