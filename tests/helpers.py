@@ -103,3 +103,9 @@ def tiny_counts(mdp: MDP, seed: int = 1, n: int = 3000, M: int = 2) -> tuple[np.
             N[m, s] = rng.multinomial(ns[s], pi[m, s])
     return N, pi
 
+
+def blas_thread_counts() -> list[int]:
+    """The thread count of every BLAS library loaded in this process (threadpoolctl)."""
+    from threadpoolctl import threadpool_info
+
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]

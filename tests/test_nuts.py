@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from helpers import blas_thread_counts
 from mergeirl import cli
 from mergeirl.errors import InputError
 from mergeirl.inference import diagnostics as dg
@@ -379,9 +380,7 @@ def test_only_the_thesis_nuts_runs_the_model_comparison():
 
 
 def _blas_threads() -> int:
-    from threadpoolctl import threadpool_info
-
-    return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    return max(blas_thread_counts())
 
 
 def blas_build(data, options):

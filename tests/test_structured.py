@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers import blas_thread_counts
 from mergeirl.errors import InputError
 from mergeirl.inference import structured as st
 from mergeirl.mdp import MDP
@@ -456,12 +457,11 @@ def test_prepare_gives_the_same_bits_whatever_blas_threads_the_process_has():
     process with two BLAS threads and one with one get the same scales, mode and whitening
     to the last bit (without the limit the anisotropy differs in its 15th digit, and NUTS
     would turn that into other draws; a one-core machine cannot tell the two apart)."""
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-    from mergeirl.statespace import THESIS_ACCEL_EDGES, THESIS_GAP_EDGES, THESIS_RELVEL_EDGES
+    from mergeirl.statespace import thesis
 
-    ss = StateSpace(np.array(THESIS_GAP_EDGES), np.array(THESIS_RELVEL_EDGES),
-                    np.array(THESIS_ACCEL_EDGES))
+    ss = thesis()
     S, A = ss.n_states, ss.n_actions
     rng = np.random.default_rng(0)
     T = np.zeros((S, A, S))
@@ -472,15 +472,12 @@ def test_prepare_gives_the_same_bits_whatever_blas_threads_the_process_has():
     N = rng.multinomial(20, np.ones(A) / A, size=(2, S)).astype(np.float64)
     N[rng.random((2, S)) > 0.5] = 0.0
 
-    def blas() -> list[int]:
-        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
-
     out = []
     for threads in (2, 1):
         with threadpool_limits(limits=threads, user_api="blas"):
-            before = blas()
+            before = blas_thread_counts()
             out.append(st.prepare(N, np.ones(2), mdp, st.StructuredOptions()))
-            assert blas() == before  # the caller's threads come back
+            assert blas_thread_counts() == before  # the caller's threads come back
     for key in ("scales", "anisotropy", "hstar", "M_white", "g", "Ftemp"):
         np.testing.assert_array_equal(out[0][key], out[1][key], err_msg=key)
     assert st.PREPARE_BLAS_THREADS == 1

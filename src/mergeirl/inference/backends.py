@@ -157,9 +157,9 @@ def map_blocks(fn: Callable[[int], T], n: int, *, workers: int | None = None,
 # BLAS / OpenMP thread counts change the float reductions of a fit's preparation (its NUTS
 # chains hold BLAS to one thread themselves, nuts.CHAIN_BLAS_THREADS, and so does the
 # structured model's prepare, structured.PREPARE_BLAS_THREADS; the thesis's prepare does
-# not), so the worker must start with this process's: their values when the package was imported (a Dask LocalCluster
-# sets them to 1 in this process's environment for its own workers, after this process's
-# libraries read them)
+# not), so the worker must start with this process's: their values when the package was
+# imported (a Dask LocalCluster sets them to 1 in this process's environment for its own
+# workers, after this process's libraries read them)
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _THREAD_ENV = {k: os.environ.get(k) for k in THREAD_VARS}
 
@@ -182,8 +182,8 @@ class SideProcess:
     never carry numbers from one fit to the next.  ``fn`` must be importable from the
     package (the worker never imports the caller's ``__main__``, so a script without an
     ``if __name__ == "__main__"`` guard is safe); the worker starts with the BLAS thread
-    settings this process started with (:data:`THREAD_VARS`).  As a context manager: leaving the block
-    normally waits for the worker and closes it; leaving it by an exception (Ctrl-C
+    settings this process started with (:data:`THREAD_VARS`).  As a context manager:
+    leaving the block normally waits for the worker and closes it; leaving it by an exception (Ctrl-C
     included) terminates it.  The worker's JAX compilation cache is a folder of this
     object's, removed on exit (a spawned worker leaves without running ``atexit``), unless
     ``MERGEIRL_JAX_CACHE`` names one.

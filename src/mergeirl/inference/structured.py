@@ -1068,7 +1068,7 @@ def laplace_policy(data: dict[str, np.ndarray], soft: bool = True) -> np.ndarray
     conditional mean ``W h*`` -- no sampling (the model comparison's cheap fit)."""
     M, S, A = data["N"].shape
     K = A - 1
-    with nuts.blas_threads(PREPARE_BLAS_THREADS):  # as prepare's (PREPARE_BLAS_THREADS)
+    with nuts.blas_threads(PREPARE_BLAS_THREADS):  # as prepare's
         rest, W, _ = conditional(data, mean_only=True)
     y = np.empty(M * S + M * S * K)
     y[M * S + data["vis"]] = data["hstar"]
