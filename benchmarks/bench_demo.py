@@ -32,7 +32,8 @@ cfg["evaluate"]["second_process"] = on
 n = int(sys.argv[3]) if sys.argv[3] != "0" else None
 demo(sys.argv[1], config=cfg, n_vehicles=n, progress=True)
 """
-STAGE = re.compile(r"^\[\d/\d\] (\w+) done in ([0-9.]+) s", re.M)
+# the infer stage's title names its model and method: "[4/6] infer (structured, mcmc) done in"
+STAGE = re.compile(r"^\[\d/\d\] (\w+)(?: \([^)]*\))? done in ([0-9.]+) s", re.M)
 
 
 def _run(folder: Path, variant: str, vehicles: int) -> dict:

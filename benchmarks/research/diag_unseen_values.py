@@ -1,0 +1,190 @@
+"""Why the values add nothing on the planning truth's unseen cells: where the loss sits, and V's scale.
+
+Research diagnostic for issue 15 (not part of the package's API).  For one truth and seed:
+simulate the demo's traffic (1,500 vehicles), hold out a fifth of the vehicles and remove
+the unseen-cell design's cells from training (``mergeirl.generalise.unseen_design``, as
+``mergeirl evaluate`` draws them), fit each variant of ``--variants`` on the true sections
+(2 chains x (100 + 200) NUTS draws each) and score the held-out frames in the removed cells:
+
+* ``structured``: the default model (scales and anisotropy by empirical Bayes);
+* ``smooth_bc``: the same with the values switched off;
+* ``reward_units``: V's prior covariance multiplied by ``1 / (1 - gamma)^2``, so that empirical
+  Bayes measures sigma_V and tau_V in reward units over the discount horizon (a value is a
+  discounted sum of rewards) instead of logit units; the model is otherwise the default;
+* ``large_v``: the default model's empirical-Bayes scales and anisotropy with V's pair set by
+  hand to ``--large-v`` (the truth's values need them: see ``truth`` below).
+
+Prints one JSON object: each variant's score per step on the removed cells, its paired
+difference from ``smooth_bc`` (se over held-out vehicles), V's scales, and the cells that
+carry most of its loss to the true policies; and, of the truth, the spread of ``c V*`` over
+states (logit units, what the model's V must reach), its mean step between neighbouring
+cells, and the policy error (visit-weighted Hellinger, on the training frames) of the true
+rewards' policy planned with the run's transition model instead of the simulator's.
+
+    .venv/bin/python benchmarks/research/diag_unseen_values.py --truth planning --seed 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mergeirl import generalise as gen
+from mergeirl import scoring, solve
+from mergeirl.extract import extract_run
+from mergeirl.inference import structured
+from mergeirl.runfolder import load_mdp, load_trajectories
+from mergeirl.simulate import section_styles, simulate_to_dir, true_model
+from mergeirl.tasks import heldout_split, task_counts
+
+VARIANTS = ("structured", "smooth_bc", "reward_units", "large_v")
+
+
+def _fitter(method: str, N: np.ndarray, n_traj: np.ndarray, mdp: Any, **options: Any) -> Any:
+    from mergeirl.inference import fit
+
+    return fit(N, n_traj, mdp, method=method, **options)
+
+
+@contextlib.contextmanager
+def value_prior_times(factor: float) -> Iterator[None]:
+    """Inside the block, the structured model's V prior covariance is ``factor^2`` times the
+    default (its blocks KV, KhV, KhhV of ``structured.base_blocks``)."""
+    original = structured.base_blocks
+
+    def scaled(*args: Any, **kwargs: Any) -> dict[str, np.ndarray]:
+        blocks = dict(original(*args, **kwargs))
+        for key in ("KV", "KhV", "KhhV"):
+            blocks[key] = blocks[key] * factor**2
+        return blocks
+
+    structured.base_blocks = scaled
+    try:
+        yield
+    finally:
+        structured.base_blocks = original
+
+
+def truth_scales(mdp: Any, tj: dict[str, Any], train: Any) -> dict[str, Any]:
+    """The truth's ``c V*`` spread and steps, and its rewards planned with the run's T."""
+    ss = mdp.statespace
+    tm = true_model(ss, section_styles(len(tj["bounds"]), tj["truth"]), seed=tj["seed"])
+    bounds = np.asarray(tj["bounds"])
+    out: dict[str, Any] = {"sections": []}
+    planned = []
+    for m in range(len(tm["c"])):
+        cv = tm["c"][m] * tm["Q"][m].max(axis=1)
+        grid = cv.reshape(ss.n_gap, ss.n_relvel)
+        out["sections"].append({
+            "c": float(tm["c"][m]), "cV_sd": float(cv.std()),
+            "cV_step_gap": float(np.abs(np.diff(grid, axis=0)).mean()),
+            "cV_step_relvel": float(np.abs(np.diff(grid, axis=1)).mean())})
+        Q = solve.value_iteration(np.asarray(mdp.T), tm["rewards"][m], float(mdp.gamma),
+                                  eps=1e-8)[1]
+        planned.append(solve.softmax_policy(Q, tm["c"][m]))
+    out["policy_error_planned_with_run_T"] = scoring.policy_error(
+        np.stack(planned), bounds, tm["policies"], bounds, train)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--truth", default="planning", choices=("planning", "myopic"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--vehicles", type=int, default=1500)
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--large-v", default="100,50", help="sigma_V,tau_V for large_v")
+    ap.add_argument("--cells", type=int, default=5, help="cells listed per variant")
+    args = ap.parse_args()
+    variants = args.variants.split(",")
+    unknown = set(variants) - set(VARIANTS)
+    if unknown:
+        ap.error(f"unknown variants {sorted(unknown)}; choose from {', '.join(VARIANTS)}")
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        data = simulate_to_dir(tmp / "data", seed=args.seed, truth=args.truth,
+                               n_vehicles=args.vehicles)
+        extract_run([data["trajectories"]], tmp / "run", progress=False)
+        traj, mdp = load_trajectories(tmp / "run"), load_mdp(tmp / "run")
+        tj = json.loads(Path(data["truth"]).read_text())
+    truth = {"bounds": np.asarray(tj["bounds"]), "policies": np.asarray(tj["policies"])}
+    b = truth["bounds"]
+    train, test = heldout_split(traj, 0.2, args.seed)
+    test = gen._frames_on(test, b)
+    design = gen.unseen_design(train, test, mdp, b, seed=args.seed)
+    nuts = {"chains": 2, "warmup": 100, "draws": 200}
+    fits: dict[str, gen.Fitted] = {}
+    seconds: dict[str, float] = {}
+
+    def fit(name: str, model: str, **opts: Any) -> None:
+        t0 = time.perf_counter()
+        fits[name] = gen.fit_models(design.kept, mdp, b, [model], fitter=_fitter,
+                                    seed=args.seed, settings={model: {**nuts, **opts}})[model]
+        seconds[name] = time.perf_counter() - t0
+        print(f"{name}: {seconds[name]:.0f} s", file=sys.stderr, flush=True)
+
+    need_default = "structured" in variants or "large_v" in variants
+    if need_default:
+        fit("structured", "structured")
+    fit("smooth_bc", "smooth_bc")
+    if "reward_units" in variants:
+        with value_prior_times(1.0 / (1.0 - float(mdp.gamma))):
+            fit("reward_units", "structured")
+    if "large_v" in variants:
+        sc = fits["structured"].info["scales"]
+        names = list(sc["values"])
+        vals = [float(sc["values"][k]) for k in names]
+        vals[:2] = [float(x) for x in args.large_v.split(",")]
+        fit("large_v", "structured", scale_values=tuple(vals),
+            anisotropy=float(sc["anisotropy"]["value"]))
+
+    S, A = mdp.n_states, mdp.n_actions
+    scored = design.scored
+    vehicles = np.unique(scored["vehicle"].to_numpy())
+    pv = gen.per_vehicle(fits, scored, vehicles, truth)
+    counts, _ = task_counts(scored, b, S, A)
+    frames = int(counts.sum())
+    cells = [(int(c // S), int(c % S)) for c in design.removed]
+
+    def cell_ll(policy: np.ndarray, m: int, s: int) -> float:
+        return float((counts[m, s] * np.log(policy[m, s])).sum())
+
+    out: dict[str, Any] = {"truth": args.truth, "seed": args.seed,
+                           "cells_removed": len(cells), "frames": frames,
+                           "truth_score": float(pv["truth"][0].sum() / pv["truth"][1].sum()),
+                           "truth_model": truth_scales(mdp, tj, design.kept), "variants": {}}
+    for name, f in fits.items():
+        loss = [(cell_ll(f.policy, m, s) - cell_ll(truth["policies"], m, s), m, s)
+                for m, s in cells]
+        loss.sort()
+        total = sum(x[0] for x in loss)
+        d = scoring.paired(pv[name][0], pv["smooth_bc"][0], pv["smooth_bc"][1])
+        row: dict[str, Any] = {"loglik": float(pv[name][0].sum() / pv[name][1].sum()),
+                               "vs_smooth_bc": {"diff": d["diff"], "se": d["se"]},
+                               "seconds": seconds[name],
+                               "loss_to_truth_nats": total}
+        sc = f.info.get("scales") or {}
+        if sc:
+            row["sigma_V"] = float(sc["values"].get("sigma_V", 0.0))
+            row["tau_V"] = float(sc["values"].get("tau_V", 0.0))
+            row["anisotropy"] = float(sc["anisotropy"]["value"])
+        row["worst_cells"] = [
+            {"section": m, "state": s, "gap_bin": s // mdp.statespace.n_relvel,
+             "relvel_bin": s % mdp.statespace.n_relvel, "frames": int(counts[m, s].sum()),
+             "loss_nats": x, "share_of_loss": x / total if total else float("nan")}
+            for x, m, s in loss[:args.cells]]
+        out["variants"][name] = row
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
