@@ -97,6 +97,11 @@ def floors(runs: list[dict[str, Any]]) -> dict[str, Any]:
             entry = {"run": tag, "fraction": row["fraction"], "diff_vs_bc": d["diff"],
                      "se": d["se"], "z": d["diff"] / d["se"] if d["se"] else None,
                      "gap_closed": (st - bc) / (tr - bc) if tr != bc else None}
+            gc = row.get("gap_closed", {}).get("scores", {}).get("structured")
+            if gc is not None:  # its se over held-out vehicles, and how far from half in it
+                entry["gap_closed_se"] = gc["se"]
+                entry["gap_closed_z_vs_half"] = ((gc["share"] - 0.5) / gc["se"]
+                                                 if gc["se"] else None)
             if row["fraction"] <= 0.1:
                 entry["pass"] = bool(entry["z"] is not None and entry["z"] > 2
                                      and entry["gap_closed"] is not None

@@ -73,6 +73,17 @@ def test_comparison_blocks_follow_the_contract(run, monkeypatch):
     steps = {row["scores"]["bc"]["steps"] for row in curve}
     assert len(steps) == 1
     assert set(curve[0]["policy_error"]) >= {"structured", "bc", "uniform"}
+    # the share of tuned bc's gap to the truth each model closes is the scores' ratio, with
+    # a standard error over the held-out vehicles
+    for row in curve:
+        gc, sc = row["gap_closed"], row["scores"]
+        assert gc["vs"] == "bc" and set(gc["scores"]) == set(sc) - {"bc", "truth"}
+        gap = sc["truth"]["loglik"] - sc["bc"]["loglik"]
+        for name, g in gc["scores"].items():
+            want = (sc[name]["loglik"] - sc["bc"]["loglik"]) / gap if gap > 0 else np.nan
+            assert g["share"] == pytest.approx(want, nan_ok=True)
+        if gap > 0:
+            assert gc["scores"]["uniform"]["se"] > 0
     # the full-data point reuses the main fits: the same scores
     assert curve[-1]["scores"]["bc"]["loglik"] == pytest.approx(cv["scores"]["bc"]["loglik"])
     # unseen cells: removed from training, so per-section cloning falls back to uniform there

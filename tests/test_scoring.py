@@ -35,6 +35,44 @@ def test_paired_difference_cancels_shared_vehicle_difficulty():
     assert scoring.paired(b, b, n) == {"diff": 0.0, "se": 0.0}
 
 
+def test_gap_closed_by_hand_and_at_its_ends():
+    base = np.array([-12.0, -20.0, -9.0])
+    target = np.array([-10.0, -16.0, -8.0])  # the target is 7 nats ahead in total
+    model = np.array([-11.0, -17.0, -9.0])  # 4 of them
+    out = scoring.gap_closed(model, base, target)
+    d, e = model - base, target - base
+    share = 4.0 / 7.0
+    assert out["share"] == pytest.approx(share)
+    assert out["se"] == pytest.approx(np.sqrt(3 / 2 * np.sum((d - share * e) ** 2)) / 7.0)
+    assert scoring.gap_closed(base, base, target)["share"] == 0.0
+    assert scoring.gap_closed(target, base, target) == {"share": 1.0, "se": 0.0}
+    # no gap to close (the target not ahead of the baseline): no share
+    assert np.isnan(scoring.gap_closed(model, target, base)["share"])
+    assert np.isnan(scoring.gap_closed(model[:1], base[:1], target[:1])["se"])
+    with pytest.raises(ValueError, match="one length"):
+        scoring.gap_closed(model, base, target[:2])
+
+
+def test_gap_closed_se_matches_the_spread_over_replications():
+    # vehicles of varied length and difficulty; the model closes 60% of each vehicle's gap
+    # on average, with noise: the se from one replication must match the share's spread
+    rng = np.random.default_rng(3)
+    V, reps = 150, 400
+    shares, ses = [], []
+    for _ in range(reps):
+        n = rng.integers(30, 300, size=V).astype(float)
+        base = rng.normal(-1.3, 0.2, size=V) * n
+        gap = rng.gamma(2.0, 0.02, size=V) * n
+        target = base + gap
+        model = base + 0.6 * gap + rng.normal(0.0, 0.4, size=V) * np.sqrt(n)
+        out = scoring.gap_closed(model, base, target)
+        shares.append(out["share"])
+        ses.append(out["se"])
+    spread = float(np.std(shares, ddof=1))
+    assert np.mean(shares) == pytest.approx(0.6, abs=0.01)
+    assert np.median(ses) == pytest.approx(spread, rel=0.15)
+
+
 def test_score_table_pairs_every_model_with_the_best_baseline():
     n = np.array([10.0, 10.0, 10.0])
     per = {"bc": (np.array([-12.0, -11, -13]), n), "bc_pooled": (np.array([-15.0, -14, -16]), n),

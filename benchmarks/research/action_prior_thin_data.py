@@ -9,7 +9,8 @@ structured model with each action prior of ``--priors``
 (``StructuredOptions.anisotropy``, ``auto``: empirical Bayes), every NUTS fit 2 chains x
 (100 + 200), on the true sections.  Prints one JSON line per fraction: each prior's held-out log-likelihood per step,
 its paired difference from bc with the standard error over held-out vehicles, the share of
-bc's gap to the true policies it closes, its policy error, and the empirical-Bayes scales.
+bc's gap to the true policies it closes (with its standard error over held-out vehicles,
+``mergeirl.scoring.gap_closed``), its policy error, and the empirical-Bayes scales.
 
     .venv/bin/python benchmarks/research/action_prior_thin_data.py --truth planning --seed 0
     .venv/bin/python benchmarks/research/action_prior_thin_data.py --truth myopic \
@@ -92,10 +93,11 @@ def main() -> None:
         pe = gen.policy_errors(fits, truth, sub)
         line.update(bc=score["bc"], truth_score=score["truth"], bc_policy_error=pe["bc"])
         for prior in seconds:
-            d = scoring.paired(pv[prior][0], pv["bc"][0], pv["bc"][1])
-            line[prior] = {"loglik": score[prior], "diff_vs_bc": d["diff"], "se": d["se"],
-                           "gap_closed": (score[prior] - score["bc"])
-                           / (score["truth"] - score["bc"]),
+            vs_bc = scoring.paired(pv[prior][0], pv["bc"][0], pv["bc"][1])
+            gc = scoring.gap_closed(pv[prior][0], pv["bc"][0], pv["truth"][0])
+            line[prior] = {"loglik": score[prior], "diff_vs_bc": vs_bc["diff"],
+                           "se": vs_bc["se"],
+                           "gap_closed": gc["share"], "gap_closed_se": gc["se"],
                            "policy_error": pe[prior], "seconds": seconds[prior],
                            "scales": scales[prior]}
         print(json.dumps(line), flush=True)

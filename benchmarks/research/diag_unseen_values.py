@@ -12,7 +12,10 @@ the unseen-cell design's cells from training (``mergeirl.generalise.unseen_desig
   Bayes measures sigma_V and tau_V in reward units over the discount horizon (a value is a
   discounted sum of rewards) instead of logit units; the model is otherwise the default;
 * ``large_v``: the default model's empirical-Bayes scales and anisotropy with V's pair set by
-  hand to ``--large-v`` (the truth's values need them: see ``truth`` below).
+  hand to ``--large-v`` (the truth's values need them: see ``truth`` below);
+* ``sim_T``: the default model given the simulator's transition model (the one the true
+  drivers planned with, from uniform-in-cell starts) instead of the run's, which no user
+  has: does the look-ahead help when its dynamics are the drivers' own?
 
 Prints one JSON object: each variant's score per step on the removed cells, its paired
 difference from ``smooth_bc`` (se over held-out vehicles), V's scales, and the cells that
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import sys
 import tempfile
@@ -46,7 +50,7 @@ from mergeirl.runfolder import load_mdp, load_trajectories
 from mergeirl.simulate import section_styles, simulate_to_dir, true_model
 from mergeirl.tasks import heldout_split, task_counts
 
-VARIANTS = ("structured", "smooth_bc", "reward_units", "large_v")
+VARIANTS = ("structured", "smooth_bc", "reward_units", "large_v", "sim_T")
 
 
 def _fitter(method: str, N: np.ndarray, n_traj: np.ndarray, mdp: Any, **options: Any) -> Any:
@@ -74,10 +78,16 @@ def value_prior_times(factor: float) -> Iterator[None]:
         structured.base_blocks = original
 
 
-def truth_scales(mdp: Any, tj: dict[str, Any], train: Any) -> dict[str, Any]:
+def the_truth(mdp: Any, tj: dict[str, Any]) -> dict[str, Any]:
+    """The simulator's true model (rewards, c, Q, policies and its T) of ``truth.json``."""
+    return true_model(mdp.statespace, section_styles(len(tj["bounds"]), tj["truth"]),
+                      seed=tj["seed"])
+
+
+def truth_scales(mdp: Any, tm: dict[str, Any], tj: dict[str, Any], train: Any
+                 ) -> dict[str, Any]:
     """The truth's ``c V*`` spread and steps, and its rewards planned with the run's T."""
     ss = mdp.statespace
-    tm = true_model(ss, section_styles(len(tj["bounds"]), tj["truth"]), seed=tj["seed"])
     bounds = np.asarray(tj["bounds"])
     out: dict[str, Any] = {"sections": []}
     planned = []
@@ -122,12 +132,13 @@ def main() -> None:
     test = gen._frames_on(test, b)
     design = gen.unseen_design(train, test, mdp, b, seed=args.seed)
     nuts = {"chains": 2, "warmup": 100, "draws": 200}
+    tm = the_truth(mdp, tj)
     fits: dict[str, gen.Fitted] = {}
     seconds: dict[str, float] = {}
 
-    def fit(name: str, model: str, **opts: Any) -> None:
+    def fit(name: str, model: str, on: Any = mdp, **opts: Any) -> None:
         t0 = time.perf_counter()
-        fits[name] = gen.fit_models(design.kept, mdp, b, [model], fitter=_fitter,
+        fits[name] = gen.fit_models(design.kept, on, b, [model], fitter=_fitter,
                                     seed=args.seed, settings={model: {**nuts, **opts}})[model]
         seconds[name] = time.perf_counter() - t0
         print(f"{name}: {seconds[name]:.0f} s", file=sys.stderr, flush=True)
@@ -146,6 +157,8 @@ def main() -> None:
         vals[:2] = [float(x) for x in args.large_v.split(",")]
         fit("large_v", "structured", scale_values=tuple(vals),
             anisotropy=float(sc["anisotropy"]["value"]))
+    if "sim_T" in variants:
+        fit("sim_T", "structured", on=dataclasses.replace(mdp, T=np.asarray(tm["T"])))
 
     S, A = mdp.n_states, mdp.n_actions
     scored = design.scored
@@ -161,7 +174,7 @@ def main() -> None:
     out: dict[str, Any] = {"truth": args.truth, "seed": args.seed,
                            "cells_removed": len(cells), "frames": frames,
                            "truth_score": float(pv["truth"][0].sum() / pv["truth"][1].sum()),
-                           "truth_model": truth_scales(mdp, tj, design.kept), "variants": {}}
+                           "truth_model": truth_scales(mdp, tm, tj, design.kept), "variants": {}}
     for name, f in fits.items():
         loss = [(cell_ll(f.policy, m, s) - cell_ll(truth["policies"], m, s), m, s)
                 for m, s in cells]

@@ -303,13 +303,27 @@ def learning_curve(train: pd.DataFrame, test: pd.DataFrame, mdp: MDP, bounds: An
         fits = fit_models(sub, mdp, b, names, fitter=fitter, settings=settings, seed=seed,
                           nuts=nuts, progress=progress,
                           reuse=full if n == train_ids.size else None, side=side)
-        table = scoring.score_table(per_vehicle(fits, test, vehicles, truth), BASELINES)
+        pv = per_vehicle(fits, test, vehicles, truth)
+        table = scoring.score_table(pv, BASELINES)
         row: dict[str, Any] = {"fraction": float(frac), "vehicles": n,
                                "frames": int(len(sub)), **table}
         if truth is not None:
             row["policy_error"] = policy_errors(fits, truth, sub)
+            if "bc" in pv:
+                row["gap_closed"] = gap_closed_table(pv)
         out.append(row)
     return out
+
+
+def gap_closed_table(pv: dict[str, tuple[np.ndarray, np.ndarray]], base: str = "bc"
+                     ) -> dict[str, Any]:
+    """``{"vs": base, "scores": {MODEL: {"share", "se"}}}``: the share of ``base``'s gap to
+    the true policies that each other model closes, with its standard error over held-out
+    vehicles (:func:`mergeirl.scoring.gap_closed`); ``pv`` is :func:`per_vehicle`'s, with the
+    truth."""
+    ll_b, ll_t = pv[base][0], pv["truth"][0]
+    return {"vs": base, "scores": {name: scoring.gap_closed(ll, ll_b, ll_t)
+                                   for name, (ll, _) in pv.items() if name not in (base, "truth")}}
 
 
 @dataclass(frozen=True)

@@ -114,6 +114,34 @@ def paired(ll_a: np.ndarray, ll_b: np.ndarray, n: np.ndarray) -> dict[str, float
     return {"diff": out["loglik"], "se": out["se"]}
 
 
+def gap_closed(ll_model: np.ndarray, ll_base: np.ndarray, ll_target: np.ndarray
+               ) -> dict[str, float]:
+    """The share of a baseline's gap to a target that a model closes, with its standard error
+    over vehicles: ``{"share": sum (l^M - l^B) / sum (l^T - l^B), "se": ...}``.
+
+    ``l^X`` are the three models' summed log-likelihoods per held-out vehicle (the same
+    vehicles and frames), so the share is ``(S_M - S_B) / (S_T - S_B)`` of the per-step
+    scores.  It is a ratio estimator over vehicles; its standard error is the delta
+    method's (Cochran 1977, Sampling Techniques, Sec. 6.3), as :func:`ratio_score`'s:
+    ``sqrt(V / (V - 1) sum_i (d_i - share e_i)^2) / |sum_i e_i|`` with ``d = l^M - l^B``,
+    ``e = l^T - l^B``.  NaN where the target does not beat the baseline in total or there
+    is no vehicle; se NaN with one vehicle.
+    """
+    lm, lb, lt = (np.asarray(x, dtype=np.float64) for x in (ll_model, ll_base, ll_target))
+    if not lm.shape == lb.shape == lt.shape or lm.ndim != 1:
+        raise ValueError(f"gap_closed: need three vectors of one length, got shapes "
+                         f"{lm.shape}, {lb.shape}, {lt.shape}")
+    d, e = lm - lb, lt - lb
+    V = d.size
+    if V == 0 or not e.sum() > 0:
+        return {"share": float("nan"), "se": float("nan")}
+    share = float(d.sum() / e.sum())
+    se = float("nan")
+    if V > 1:
+        se = float(np.sqrt(V / (V - 1) * np.sum((d - share * e) ** 2)) / e.sum())
+    return {"share": share, "se": se}
+
+
 def score_table(per_vehicle: dict[str, tuple[np.ndarray, np.ndarray]],
                 baselines: Sequence[str] = ("bc", "bc_pooled"), focus: str = "structured"
                 ) -> dict[str, Any]:
