@@ -13,9 +13,15 @@ the unseen-cell design's cells from training (``mergeirl.generalise.unseen_desig
   discounted sum of rewards) instead of logit units; the model is otherwise the default;
 * ``large_v``: the default model's empirical-Bayes scales and anisotropy with V's pair set by
   hand to ``--large-v`` (the truth's values need them: see ``truth`` below);
-* ``sim_T``: the default model given the simulator's transition model (the one the true
-  drivers planned with, from uniform-in-cell starts) instead of the run's, which no user
-  has: does the look-ahead help when its dynamics are the drivers' own?
+* ``sim_T``: the default model given the transition model the true drivers planned with
+  (the simulator's, from uniform-in-cell starts; with ``--plan-T observed`` the first
+  simulation's) instead of the run's, which no user has: does the look-ahead help when
+  its dynamics are the drivers' own?
+
+``--plan-T observed`` makes drivers who know their world's dynamics: a first simulation
+gives the T of its observed points (Fig 2.5's construction, as a run builds it), the true
+policies are planned with it, and the traffic is simulated again with them (same seed).
+The run's T then comes from the second simulation's points: close to the drivers' own.
 
 Prints one JSON object: each variant's score per step on the removed cells, its paired
 difference from ``smooth_bc`` (se over held-out vehicles), V's scales, and the cells that
@@ -44,10 +50,11 @@ import numpy as np
 
 from mergeirl import generalise as gen
 from mergeirl import scoring, solve
+from mergeirl import simulate as sim
 from mergeirl.extract import extract_run
 from mergeirl.inference import structured
 from mergeirl.runfolder import load_mdp, load_trajectories
-from mergeirl.simulate import section_styles, simulate_to_dir, true_model
+from mergeirl.simulate import section_styles, simulate_to_dir
 from mergeirl.tasks import heldout_split, task_counts
 
 VARIANTS = ("structured", "smooth_bc", "reward_units", "large_v", "sim_T")
@@ -80,8 +87,29 @@ def value_prior_times(factor: float) -> Iterator[None]:
 
 def the_truth(mdp: Any, tj: dict[str, Any]) -> dict[str, Any]:
     """The simulator's true model (rewards, c, Q, policies and its T) of ``truth.json``."""
-    return true_model(mdp.statespace, section_styles(len(tj["bounds"]), tj["truth"]),
-                      seed=tj["seed"])
+    return sim.true_model(mdp.statespace, section_styles(len(tj["bounds"]), tj["truth"]),
+                          seed=tj["seed"])
+
+
+@contextlib.contextmanager
+def drivers_plan_with(T: np.ndarray) -> Iterator[None]:
+    """Inside the block, the simulator's true drivers plan with ``T`` (their rewards and c
+    unchanged; ``Q* = solve.q_exact(T, R)``) instead of the uniform-in-cell T."""
+    original = sim.true_model
+
+    def planned(ss: Any, styles: Any, *, seed: int = 0, gamma: float = sim.GAMMA
+                ) -> dict[str, Any]:
+        tm = dict(original(ss, styles, seed=seed, gamma=gamma))
+        Q = np.stack([np.asarray(solve.q_exact(T, R, gamma)) for R in tm["rewards"]])
+        tm.update(T=T, Q=Q, policies=np.stack([solve.softmax_policy(Q[m], tm["c"][m])
+                                               for m in range(len(tm["c"]))]))
+        return tm
+
+    sim.true_model = planned
+    try:
+        yield
+    finally:
+        sim.true_model = original
 
 
 def truth_scales(mdp: Any, tm: dict[str, Any], tj: dict[str, Any], train: Any
@@ -98,8 +126,7 @@ def truth_scales(mdp: Any, tm: dict[str, Any], tj: dict[str, Any], train: Any
             "c": float(tm["c"][m]), "cV_sd": float(cv.std()),
             "cV_step_gap": float(np.abs(np.diff(grid, axis=0)).mean()),
             "cV_step_relvel": float(np.abs(np.diff(grid, axis=1)).mean())})
-        Q = solve.value_iteration(np.asarray(mdp.T), tm["rewards"][m], float(mdp.gamma),
-                                  eps=1e-8)[1]
+        Q = np.asarray(solve.q_exact(np.asarray(mdp.T), tm["rewards"][m], float(mdp.gamma)))
         planned.append(solve.softmax_policy(Q, tm["c"][m]))
     out["policy_error_planned_with_run_T"] = scoring.policy_error(
         np.stack(planned), bounds, tm["policies"], bounds, train)
@@ -114,13 +141,24 @@ def main() -> None:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--large-v", default="100,50", help="sigma_V,tau_V for large_v")
     ap.add_argument("--cells", type=int, default=5, help="cells listed per variant")
+    ap.add_argument("--plan-T", default="uniform", choices=("uniform", "observed"),
+                    help="the T the true drivers plan with: the simulator's (uniform-in-cell "
+                         "starts), or the one built from a first simulation's observed points "
+                         "(drivers who know their world's dynamics; the traffic is simulated "
+                         "again with the policies planned with it)")
     args = ap.parse_args()
     variants = args.variants.split(",")
     unknown = set(variants) - set(VARIANTS)
     if unknown:
         ap.error(f"unknown variants {sorted(unknown)}; choose from {', '.join(VARIANTS)}")
+    plan = contextlib.ExitStack()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        if args.plan_T == "observed":
+            first = simulate_to_dir(tmp / "first" / "data", seed=args.seed, truth=args.truth,
+                                    n_vehicles=args.vehicles)
+            extract_run([first["trajectories"]], tmp / "first" / "run", progress=False)
+            plan.enter_context(drivers_plan_with(np.asarray(load_mdp(tmp / "first" / "run").T)))
         data = simulate_to_dir(tmp / "data", seed=args.seed, truth=args.truth,
                                n_vehicles=args.vehicles)
         extract_run([data["trajectories"]], tmp / "run", progress=False)
@@ -171,7 +209,7 @@ def main() -> None:
     def cell_ll(policy: np.ndarray, m: int, s: int) -> float:
         return float((counts[m, s] * np.log(policy[m, s])).sum())
 
-    out: dict[str, Any] = {"truth": args.truth, "seed": args.seed,
+    out: dict[str, Any] = {"truth": args.truth, "seed": args.seed, "plan_T": args.plan_T,
                            "cells_removed": len(cells), "frames": frames,
                            "truth_score": float(pv["truth"][0].sum() / pv["truth"][1].sum()),
                            "truth_model": truth_scales(mdp, tm, tj, design.kept), "variants": {}}
@@ -196,6 +234,7 @@ def main() -> None:
              "loss_nats": x, "share_of_loss": x / total if total else float("nan")}
             for x, m, s in loss[:args.cells]]
         out["variants"][name] = row
+    plan.close()
     print(json.dumps(out, indent=1))
 
 
