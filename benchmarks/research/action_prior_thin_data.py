@@ -42,6 +42,21 @@ def _fitter(method: str, N: np.ndarray, n_traj: np.ndarray, mdp: Any, **options:
     return fit(N, n_traj, mdp, method=method, **options)
 
 
+def simulated_split(work: Path, truth: str, seed: int, vehicles: int) -> dict[str, Any]:
+    """Simulate ``vehicles`` with the ``truth`` and ``seed`` into ``work``, extract them and
+    hold out a fifth of the vehicles (seeded as ``mergeirl.evaluate``): ``{"traj", "mdp",
+    "truth_json", "truth" (bounds, policies), "train", "test" (frames on the true
+    sections)}``.  The research scripts of issue 15 share it."""
+    data = simulate_to_dir(work / "data", seed=seed, truth=truth, n_vehicles=vehicles)
+    extract_run([data["trajectories"]], work / "run", progress=False)
+    traj, mdp = load_trajectories(work / "run"), load_mdp(work / "run")
+    tj = json.loads(Path(data["truth"]).read_text())
+    arrays = {"bounds": np.asarray(tj["bounds"]), "policies": np.asarray(tj["policies"])}
+    train, test = heldout_split(traj, 0.2, seed)
+    return {"traj": traj, "mdp": mdp, "truth_json": tj, "truth": arrays, "train": train,
+            "test": gen._frames_on(test, arrays["bounds"])}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--truth", default="planning", choices=("planning", "myopic"))
@@ -54,16 +69,9 @@ def main() -> None:
     ap.add_argument("--vehicles", type=int, default=1500)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        data = simulate_to_dir(tmp / "data", seed=args.seed, truth=args.truth,
-                               n_vehicles=args.vehicles)
-        extract_run([data["trajectories"]], tmp / "run", progress=False)
-        traj, mdp = load_trajectories(tmp / "run"), load_mdp(tmp / "run")
-        tj = json.loads(Path(data["truth"]).read_text())
-    truth = {"bounds": np.asarray(tj["bounds"]), "policies": np.asarray(tj["policies"])}
+        run = simulated_split(Path(d), args.truth, args.seed, args.vehicles)
+    mdp, truth, train, test = run["mdp"], run["truth"], run["train"], run["test"]
     b = truth["bounds"]
-    train, test = heldout_split(traj, 0.2, args.seed)
-    test = gen._frames_on(test, b)
     vehicles = np.unique(test["vehicle"].to_numpy())
     ids = np.unique(train["vehicle"].to_numpy())
     order = np.random.default_rng([args.seed, 15]).permutation(ids)  # learning_curve's

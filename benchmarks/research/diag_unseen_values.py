@@ -47,23 +47,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from action_prior_thin_data import _fitter, simulated_split  # this folder: the same split
 
 from mergeirl import generalise as gen
 from mergeirl import scoring, solve
 from mergeirl import simulate as sim
-from mergeirl.extract import extract_run
 from mergeirl.inference import structured
-from mergeirl.runfolder import load_mdp, load_trajectories
-from mergeirl.simulate import section_styles, simulate_to_dir
-from mergeirl.tasks import heldout_split, task_counts
+from mergeirl.simulate import section_styles
+from mergeirl.tasks import task_counts
 
 VARIANTS = ("structured", "smooth_bc", "reward_units", "large_v", "sim_T")
-
-
-def _fitter(method: str, N: np.ndarray, n_traj: np.ndarray, mdp: Any, **options: Any) -> Any:
-    from mergeirl.inference import fit
-
-    return fit(N, n_traj, mdp, method=method, **options)
 
 
 @contextlib.contextmanager
@@ -155,19 +148,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         if args.plan_T == "observed":
-            first = simulate_to_dir(tmp / "first" / "data", seed=args.seed, truth=args.truth,
-                                    n_vehicles=args.vehicles)
-            extract_run([first["trajectories"]], tmp / "first" / "run", progress=False)
-            plan.enter_context(drivers_plan_with(np.asarray(load_mdp(tmp / "first" / "run").T)))
-        data = simulate_to_dir(tmp / "data", seed=args.seed, truth=args.truth,
-                               n_vehicles=args.vehicles)
-        extract_run([data["trajectories"]], tmp / "run", progress=False)
-        traj, mdp = load_trajectories(tmp / "run"), load_mdp(tmp / "run")
-        tj = json.loads(Path(data["truth"]).read_text())
-    truth = {"bounds": np.asarray(tj["bounds"]), "policies": np.asarray(tj["policies"])}
+            first = simulated_split(tmp / "first", args.truth, args.seed, args.vehicles)
+            plan.enter_context(drivers_plan_with(np.asarray(first["mdp"].T)))
+        run = simulated_split(tmp, args.truth, args.seed, args.vehicles)
+    mdp, tj, truth = run["mdp"], run["truth_json"], run["truth"]
+    train, test = run["train"], run["test"]
     b = truth["bounds"]
-    train, test = heldout_split(traj, 0.2, args.seed)
-    test = gen._frames_on(test, b)
     design = gen.unseen_design(train, test, mdp, b, seed=args.seed)
     nuts = {"chains": 2, "warmup": 100, "draws": 200}
     tm = the_truth(mdp, tj)
@@ -190,8 +176,7 @@ def main() -> None:
             fit("reward_units", "structured")
     if "large_v" in variants:
         sc = fits["structured"].info["scales"]
-        names = list(sc["values"])
-        vals = [float(sc["values"][k]) for k in names]
+        vals = [float(v) for v in sc["values"].values()]  # in the order of scale_names
         vals[:2] = [float(x) for x in args.large_v.split(",")]
         fit("large_v", "structured", scale_values=tuple(vals),
             anisotropy=float(sc["anisotropy"]["value"]))
@@ -218,9 +203,9 @@ def main() -> None:
                 for m, s in cells]
         loss.sort()
         total = sum(x[0] for x in loss)
-        d = scoring.paired(pv[name][0], pv["smooth_bc"][0], pv["smooth_bc"][1])
+        vs_sbc = scoring.paired(pv[name][0], pv["smooth_bc"][0], pv["smooth_bc"][1])
         row: dict[str, Any] = {"loglik": float(pv[name][0].sum() / pv[name][1].sum()),
-                               "vs_smooth_bc": {"diff": d["diff"], "se": d["se"]},
+                               "vs_smooth_bc": vs_sbc,
                                "seconds": seconds[name],
                                "loss_to_truth_nats": total}
         sc = f.info.get("scales") or {}
