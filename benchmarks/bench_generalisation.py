@@ -58,10 +58,14 @@ def one(truth: str, seed: int, args: argparse.Namespace, work: Path) -> dict[str
     for name in ("structured", "smooth_bc"):  # the ablation keeps the model's own prior
         settings[name]["action_prior"] = args.action_prior
         settings[name]["anisotropy"] = args.anisotropy
+    settings["structured"]["hold_frames"] = args.hold_frames  # smooth_bc has no look-ahead
+    # the run's model takes its options from the fit options, not from settings (evaluate
+    # gives them to every refit of the run's entry): its prior options go there too
+    own = {k: v for k, v in settings["structured"].items() if k not in nuts}
     out = evaluate(traj, mdp, truth_arrays["bounds"], truth=truth_arrays, fraction=0.2,
                    split_seed=seed, method="mcmc", progress=args.progress, fitter=_fitter,
                    compare_models=gen.DEFAULT_MODELS, curve=True, unseen=True, calibrate=True,
-                   settings=settings, model="structured", seed=seed, **nuts)
+                   settings=settings, model="structured", seed=seed, **nuts, **own)
     # the coverage before the fix: the likelihood treats frames as independent
     train, test = heldout_split(traj, 0.2, seed)
     before = gen.fit_models(train, mdp, truth_arrays["bounds"], ["structured"], fitter=_fitter,
@@ -188,6 +192,9 @@ def main() -> None:
     ap.add_argument("--anisotropy", type=_anisotropy, default=StructuredOptions().anisotropy,
                     help="StructuredOptions.anisotropy of structured and smooth_bc: a number, "
                          "or 'auto' (empirical Bayes, the default)")
+    ap.add_argument("--hold-frames", type=int, default=StructuredOptions().hold_frames,
+                    help="frames an action is held in the structured model's look-ahead "
+                         "(StructuredOptions.hold_frames; 1: the thesis's one-frame step)")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()

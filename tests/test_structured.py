@@ -8,7 +8,7 @@ import pytest
 from helpers import blas_thread_counts
 from mergeirl.errors import InputError
 from mergeirl.inference import structured as st
-from mergeirl.mdp import MDP
+from mergeirl.mdp import MDP, held
 from mergeirl.solve import solve_exact
 from mergeirl.statespace import StateSpace
 
@@ -286,6 +286,30 @@ def test_forward_solve_of_derived_reward_gives_back_values_and_policy(soft, scal
                                np.einsum("msa,dmsa->d", N, np.log(out["policy"])), rtol=1e-12)
 
 
+def test_held_actions_are_the_model_on_the_held_mdp():
+    """hold_frames = k fits the model of mergeirl.mdp.held(mdp, k): T^k and gamma^k in the
+    look-ahead, and the derived reward solves that MDP's soft Bellman equation."""
+    mdp, k = tiny_mdp(), 3
+    N = tiny_counts(mdp)
+    data, dens = density(N, mdp, options(hold_frames=k))
+    ref, _ = density(N, held(mdp, k), options())
+    one, _ = density(N, mdp, options())
+    np.testing.assert_array_equal(data["T"], ref["T"])
+    assert float(data["gamma"]) == pytest.approx(mdp.gamma**k)
+    np.testing.assert_allclose(data["hstar"], ref["hstar"], rtol=1e-12, atol=1e-12)
+    assert not np.allclose(data["hstar"], one["hstar"], atol=1e-6)  # the step matters
+    out = dens.derive(_draws(dens, np.random.default_rng(5), 2))
+    Tk, gk = held(mdp, k).T, mdp.gamma**k
+    for d in range(2):
+        for m in range(2):
+            r, V = out["reward"][d, m], out["value"][d, m]
+            W = np.zeros(mdp.n_states)
+            for _ in range(3000):
+                q = r + gk * np.einsum("sat,t->sa", Tk, W)
+                W = np.log(np.exp(q - q.max(1, keepdims=True)).sum(1)) + q.max(1)
+            np.testing.assert_allclose(W, V, atol=1e-9)
+
+
 def test_derive_is_deterministic_in_the_draws():
     mdp = tiny_mdp()
     N = tiny_counts(mdp)
@@ -330,6 +354,8 @@ def test_prepare_rejects_bad_input_with_one_line(bad, match):
     (dict(whiten_dtype="float16"), "whiten_dtype: must be one of"),
     (dict(anisotropy=0.0), "anisotropy: must be greater than 0"),
     (dict(anisotropy="wide"), "anisotropy: must be a number"),
+    (dict(hold_frames=0), "hold_frames: must be at least 1"),
+    (dict(hold_frames=2.5), "hold_frames: must be an integer"),
 ])
 def test_bad_options_are_refused_with_one_line_naming_the_option(bad, match):
     with pytest.raises(InputError, match=match) as e:

@@ -17,6 +17,15 @@ the unseen-cell design's cells from training (``mergeirl.generalise.unseen_desig
   (the simulator's, from uniform-in-cell starts; with ``--plan-T observed`` the first
   simulation's) instead of the run's, which no user has: does the look-ahead help when
   its dynamics are the drivers' own?
+* ``hold``: the default model given a transition model built as the run's (Fig 2.5, start
+  points drawn from the observed points in each cell) but with the action held for
+  ``--hold-frames`` frames (one constant-acceleration step of k * 0.1 s), one variant
+  ``hold_k`` per k: does a decision step that moves a car across cells carry the drivers'
+  look-ahead where the one-frame step cannot?  (The true drivers still plan one frame at a
+  time, so this T is misspecified.)
+* ``power``: the same hold built from the run's one-frame T alone, the model's
+  ``hold_frames = k`` (``mergeirl.mdp.held``: ``T_a^k`` and ``gamma^k``, the position inside
+  a cell forgotten after each frame): what a model that sees only ``mdp.T`` can build.
 
 ``--plan-T observed`` makes drivers who know their world's dynamics: a first simulation
 gives the T of its observed points (Fig 2.5's construction, as a run builds it), the true
@@ -52,11 +61,12 @@ from action_prior_thin_data import _fitter, simulated_split  # this folder: the 
 from mergeirl import generalise as gen
 from mergeirl import scoring, solve
 from mergeirl import simulate as sim
+from mergeirl.dynamics import transition_model
 from mergeirl.inference import structured
 from mergeirl.simulate import section_styles
 from mergeirl.tasks import task_counts
 
-VARIANTS = ("structured", "smooth_bc", "reward_units", "large_v", "sim_T")
+VARIANTS = ("structured", "smooth_bc", "reward_units", "large_v", "sim_T", "hold", "power")
 
 
 @contextlib.contextmanager
@@ -133,6 +143,7 @@ def main() -> None:
     ap.add_argument("--vehicles", type=int, default=1500)
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--large-v", default="100,50", help="sigma_V,tau_V for large_v")
+    ap.add_argument("--hold-frames", default="10", help="comma-separated k for hold")
     ap.add_argument("--cells", type=int, default=5, help="cells listed per variant")
     ap.add_argument("--plan-T", default="uniform", choices=("uniform", "observed"),
                     help="the T the true drivers plan with: the simulator's (uniform-in-cell "
@@ -182,6 +193,15 @@ def main() -> None:
             anisotropy=float(sc["anisotropy"]["value"]))
     if "sim_T" in variants:
         fit("sim_T", "structured", on=dataclasses.replace(mdp, T=np.asarray(tm["T"])))
+    if "hold" in variants:
+        traj = run["traj"]
+        for k in (int(x) for x in args.hold_frames.split(",")):
+            T_k = transition_model(mdp.statespace, traj["gap"].to_numpy(),
+                                   traj["relvel"].to_numpy(), seed=args.seed, dt=k * mdp.dt)
+            fit(f"hold_{k}", "structured", on=dataclasses.replace(mdp, T=T_k))
+    if "power" in variants:
+        for k in (int(x) for x in args.hold_frames.split(",")):
+            fit(f"power_{k}", "structured", hold_frames=k)
 
     S, A = mdp.n_states, mdp.n_actions
     scored = design.scored

@@ -160,6 +160,10 @@ class StructuredOptions(NUTSOptions):
     values: bool = option(True, cli=False,
                           help="structured: the look-ahead gamma T V in the logits (false: "
                                "smooth behaviour cloning, the ablation smooth_bc)")
+    hold_frames: int = option(1, ge=1, le=100, cli=False,
+                              help="structured: frames an action is held in the look-ahead "
+                                   "gamma^k T^k V (mergeirl.mdp.held; 1: the thesis's "
+                                   "one-frame step)")
     ridge: float = option(0.01, gt=0, cli=False,
                           help="structured: the grid field's ridge, relative to a neighbour's "
                                "weight")

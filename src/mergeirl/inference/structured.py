@@ -10,6 +10,8 @@ reinforcement learning", for sampling in value space instead of reward space)
   the acceleration, by default);
 * logits ``l_m(s, a) = kappa_m(a) + eta_m(s, a) + gamma sum_s' T(s'|s, a) V_m(s')``,
   policy ``pi_m = softmax_a l_m``, log-likelihood ``temper * sum N_m log pi_m``.
+  With ``hold_frames = k`` > 1 the model is that of ``mergeirl.mdp.held(mdp, k)``: an
+  action held for k frames, ``gamma^k T_a^k`` in place of ``gamma T`` everywhere below.
 
 Gauges.  Softmax ignores a per-state constant, so (i) the action-mean of ``eta_m(s, .)``
 and of ``kappa_m`` are not identified by the likelihood: both are centred over actions,
@@ -124,7 +126,7 @@ from mergeirl.errors import InputError
 from mergeirl.inference import nuts
 from mergeirl.inference.nuts import Density
 from mergeirl.inference.options import SCALE_MODES, StructuredOptions
-from mergeirl.mdp import MDP
+from mergeirl.mdp import MDP, held
 
 __all__ = ["SCALE_MODES", "SCALE_NAMES", "Density", "StructuredOptions", "action_basis", "build",
            "fit", "prepare", "scale_names"]
@@ -687,7 +689,8 @@ def prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOpti
     the GMRF eigenbasis and T's sparse form instead (:func:`_prepare_sampled`).
     """
     with nuts.blas_threads(PREPARE_BLAS_THREADS):
-        return _prepare(N, n_traj, mdp, options)
+        _check(N, n_traj, mdp, options)
+        return _prepare(N, n_traj, held(mdp, options.hold_frames), options)
 
 
 def _prepare(N: np.ndarray, n_traj: np.ndarray, mdp: MDP, options: StructuredOptions
