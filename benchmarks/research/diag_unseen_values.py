@@ -33,7 +33,8 @@ policies are planned with it, and the traffic is simulated again with them (same
 The run's T then comes from the second simulation's points: close to the drivers' own.
 
 Prints one JSON object: each variant's score per step on the removed cells, its paired
-difference from ``smooth_bc`` (se over held-out vehicles), V's scales, and the cells that
+difference from ``smooth_bc`` (se over held-out vehicles), the Laplace evidence of its
+empirical-Bayes scales on the kept frames (``laplace_evidence``, nats), V's scales, and the cells that
 carry most of its loss to the true policies; and, of the truth, the spread of ``c V*`` over
 states (logit units, what the model's V must reach), its mean step between neighbouring
 cells, and the policy error (visit-weighted Hellinger, on the training frames) of the true
@@ -92,6 +93,26 @@ def the_truth(mdp: Any, tj: dict[str, Any]) -> dict[str, Any]:
     """The simulator's true model (rewards, c, Q, policies and its T) of ``truth.json``."""
     return sim.true_model(mdp.statespace, section_styles(len(tj["bounds"]), tj["truth"]),
                           seed=tj["seed"])
+
+
+@contextlib.contextmanager
+def laplace_evidence(seen: list[float]) -> Iterator[None]:
+    """Inside the block, every value of the Laplace log marginal (posterior of the
+    log-variances) that the structured model's empirical Bayes computes is appended to
+    ``seen``; its largest is the evidence at the empirical-Bayes scales (fits run in this
+    process)."""
+    original = structured._eb_terms
+
+    def recorded(*args: Any, **kwargs: Any) -> Any:
+        out = original(*args, **kwargs)
+        seen.append(float(out[0]))
+        return out
+
+    structured._eb_terms = recorded
+    try:
+        yield
+    finally:
+        structured._eb_terms = original
 
 
 @contextlib.contextmanager
@@ -171,11 +192,17 @@ def main() -> None:
     fits: dict[str, gen.Fitted] = {}
     seconds: dict[str, float] = {}
 
+    evidence: dict[str, float] = {}
+
     def fit(name: str, model: str, on: Any = mdp, **opts: Any) -> None:
         t0 = time.perf_counter()
-        fits[name] = gen.fit_models(design.kept, on, b, [model], fitter=_fitter,
-                                    seed=args.seed, settings={model: {**nuts, **opts}})[model]
+        seen: list[float] = []
+        with laplace_evidence(seen):
+            fits[name] = gen.fit_models(design.kept, on, b, [model], fitter=_fitter,
+                                        seed=args.seed, settings={model: {**nuts, **opts}})[model]
         seconds[name] = time.perf_counter() - t0
+        if seen:  # none where the scales are given with the anisotropy
+            evidence[name] = max(seen)
         print(f"{name}: {seconds[name]:.0f} s", file=sys.stderr, flush=True)
 
     need_default = "structured" in variants or "large_v" in variants
@@ -227,7 +254,8 @@ def main() -> None:
         row: dict[str, Any] = {"loglik": float(pv[name][0].sum() / pv[name][1].sum()),
                                "vs_smooth_bc": vs_sbc,
                                "seconds": seconds[name],
-                               "loss_to_truth_nats": total}
+                               "loss_to_truth_nats": total,
+                               "laplace_evidence": evidence.get(name)}
         sc = f.info.get("scales") or {}
         if sc:
             row["sigma_V"] = float(sc["values"].get("sigma_V", 0.0))
