@@ -242,3 +242,23 @@ def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_pa
     assert set(ev["cv"]["scores"]) >= {"structured", "smooth_bc", "thesis", "bc", "truth"}
     assert ev["calibration"]["model"] == "structured" and ev["calibration"]["cells"] > 50
     assert ev["split"]["test_vehicles"] >= 100
+
+
+def test_a_demo_config_file_changes_only_the_keys_it_sets(tmp_path):
+    from mergeirl.config import load_config
+    from mergeirl.pipeline import DEMO_SETTINGS, apply_demo_settings, demo_config
+
+    assert demo_config() == apply_demo_settings(load_config())
+    f = tmp_path / "demo.toml"
+    f.write_text("[infer.structured]\nhold_frames = 3\n[evaluate]\nrefit_draws = 50\n")
+    cfg = demo_config(f)
+    assert cfg["infer"]["structured"]["hold_frames"] == 3
+    assert cfg["evaluate"]["refit_draws"] == 50  # the file's key wins
+    assert cfg["evaluate"]["refit_chains"] == DEMO_SETTINGS["evaluate"]["refit_chains"]
+    assert cfg["infer"]["beside"] == "thesis" and cfg["infer"]["mcmc"]["warmup"] == 100
+    assert load_config(f)["evaluate"]["refit_chains"] == 0  # a run's config: no demo settings
+    f.write_text('[infer]\nbeside = ""\n')  # the file can set a demo key back
+    assert demo_config(f)["infer"]["beside"] == ""
+    f.write_text("[evaluate]\nrefit_draws = -1\n")
+    with pytest.raises(InputError, match=r"demo\.toml: evaluate\.refit_draws"):
+        demo_config(f)

@@ -109,9 +109,10 @@ def _record(cfg: Mapping[str, Any]) -> Config:
     return Config.from_table(cfg, where="")
 
 
-def load_config(path: Path | str | None = None, overrides: Mapping[str, Any] | None = None
-                ) -> dict[str, Any]:
-    """The resolved configuration: defaults, then the TOML file at ``path``, then ``overrides``.
+def load_config(path: Path | str | None = None, overrides: Mapping[str, Any] | None = None,
+                *, base: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The resolved configuration: defaults, then ``base`` (nested tables, e.g. the demo's
+    settings), then the TOML file at ``path``, then ``overrides``.
 
     ``overrides`` maps dotted keys (``"infer.method"``) or tables to values; ``None`` values
     are ignored (an option the user did not give).  Unknown keys, wrong types and
@@ -119,7 +120,7 @@ def load_config(path: Path | str | None = None, overrides: Mapping[str, Any] | N
     path for a key of the file).  Returns the TOML form (``"auto"``/``""`` for unset
     values) as a nested dict; :func:`stage_record` gives a table's record.
     """
-    cfg = Config()
+    cfg = Config() if base is None else Config.from_table(copy.deepcopy(dict(base)), where="")
     if path is not None:
         path = Path(path)
         if not path.is_file():
@@ -129,7 +130,7 @@ def load_config(path: Path | str | None = None, overrides: Mapping[str, Any] | N
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise InputError(f"{path}: not valid TOML ({exc})") from None
         try:
-            cfg = Config.from_table(data, where="")
+            cfg = Config.from_table(data, where="", base=cfg)
         except InputError as exc:
             raise InputError(f"{path}: {exc}") from None
     if overrides:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -184,6 +184,14 @@ def apply_demo_settings(cfg: dict[str, Any]) -> dict[str, Any]:
     return cfg
 
 
+def demo_config(path: Path | str | None = None,
+                overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The demo's configuration: the defaults with :data:`DEMO_SETTINGS`, then the TOML file
+    at ``path`` over them (a key the file sets wins; the rest keep the demo's values), then
+    ``overrides`` (as :func:`mergeirl.config.load_config`)."""
+    return load_config(path, overrides, base=DEMO_SETTINGS)
+
+
 def demo(run: Path | str | None = None, *, seed: int | None = None, method: str | None = None,
          n_vehicles: int | None = None, config: dict[str, Any] | None = None,
          progress: bool = True) -> Path:
@@ -191,16 +199,14 @@ def demo(run: Path | str | None = None, *, seed: int | None = None, method: str 
     report's path.  ``run`` defaults to ``runs/demo``; ``seed`` (default 0) seeds the simulation
     and, when given, every stage (else the config's seeds hold); ``method`` overrides the
     inference method (default: the config's, mcmc).  Without ``config`` the defaults hold
-    with :data:`DEMO_SETTINGS`."""
+    with :data:`DEMO_SETTINGS` (:func:`demo_config`); a ``config`` given is used as it is."""
     from mergeirl.config import set_seed
     from mergeirl.simulate import simulate_to_dir
 
     run = Path(run) if run is not None else DEFAULT_DEMO_RUN
     if run.exists() and not run.is_dir():
         raise InputError(f"{run}: exists and is not a folder")
-    cfg = config if config is not None else load_config()
-    if config is None:
-        apply_demo_settings(cfg)
+    cfg = config if config is not None else demo_config()
     if seed is not None:
         set_seed(cfg, seed)
     if method is not None:

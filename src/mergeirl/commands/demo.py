@@ -21,14 +21,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="inference method (default mcmc: NUTS; lw selects the thesis's model)")
     parser.add_argument("--vehicles", type=int, default=None, metavar="N",
                         help="simulated lane-6 vehicles (default: the simulator's)")
-    parser.add_argument("--config", metavar="FILE", default=None, help="TOML config")
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="TOML config, over the demo's own settings (the keys it sets win)")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
 
 
 def main(args: argparse.Namespace) -> int:
-    from mergeirl.config import load_config, set_seed
+    from mergeirl.config import set_seed
     from mergeirl.inference.lw import LowESSWarning
-    from mergeirl.pipeline import demo
+    from mergeirl.pipeline import demo, demo_config
     from mergeirl.simulate import SimulateOptions
 
     # the pipeline prints the infer stage's warning as one line; not the warnings module's copy
@@ -36,11 +37,8 @@ def main(args: argparse.Namespace) -> int:
 
     if args.vehicles is not None:  # checked here, before anything is written
         SimulateOptions.make({"n_vehicles": args.vehicles}, label=SimulateOptions.flag_of)
-    cfg = load_config(args.config, {"infer.model": args.model})
-    if args.config is None:  # the demo's own settings (mergeirl.pipeline.DEMO_SETTINGS)
-        from mergeirl.pipeline import apply_demo_settings
-
-        apply_demo_settings(cfg)
+    # the demo's own settings (mergeirl.pipeline.DEMO_SETTINGS), with the file's keys over them
+    cfg = demo_config(args.config, {"infer.model": args.model})
     if args.seed is not None:
         set_seed(cfg, args.seed, name="--seed")  # checked here, before anything is written
     report = demo(args.run, seed=args.seed, method=args.method, n_vehicles=args.vehicles,
