@@ -91,6 +91,16 @@ def predictive_mcse(draws: np.ndarray, counts: np.ndarray) -> float:
     return float(np.sqrt(L.var(ddof=1) / max(e, 1.0)))
 
 
+def _ratio(num: np.ndarray, den: np.ndarray) -> tuple[float, float]:
+    """``sum num / sum den`` over V >= 1 units and its delta-method standard error
+    ``sqrt(V / (V - 1) sum_i (num_i - r den_i)^2) / |sum den|`` (NaN with one unit)."""
+    r = float(num.sum() / den.sum())
+    V = num.size
+    if V < 2:
+        return r, float("nan")
+    return r, float(np.sqrt(V / (V - 1) * np.sum((num - r * den) ** 2)) / abs(den.sum()))
+
+
 def ratio_score(ll: np.ndarray, n: np.ndarray) -> dict[str, float]:
     """``{"loglik": sum l / sum n, "se": its standard error over vehicles}`` (module doc);
     vehicles with no frame count for nothing; NaN with no frame, se NaN with one vehicle."""
@@ -100,10 +110,7 @@ def ratio_score(ll: np.ndarray, n: np.ndarray) -> dict[str, float]:
     V = int(use.sum())
     if V == 0:
         return {"loglik": float("nan"), "se": float("nan"), "vehicles": 0, "steps": 0}
-    r = float(ll.sum() / n.sum())
-    se = float("nan")
-    if V > 1:
-        se = float(np.sqrt(V / (V - 1) * np.sum((ll - r * n) ** 2)) / n.sum())
+    r, se = _ratio(ll, n)
     return {"loglik": r, "se": se, "vehicles": V, "steps": int(n.sum())}
 
 
@@ -132,13 +139,9 @@ def gap_closed(ll_model: np.ndarray, ll_base: np.ndarray, ll_target: np.ndarray
         raise ValueError(f"gap_closed: need three vectors of one length, got shapes "
                          f"{lm.shape}, {lb.shape}, {lt.shape}")
     d, e = lm - lb, lt - lb
-    V = d.size
-    if V == 0 or not e.sum() > 0:
+    if d.size == 0 or not e.sum() > 0:
         return {"share": float("nan"), "se": float("nan")}
-    share = float(d.sum() / e.sum())
-    se = float("nan")
-    if V > 1:
-        se = float(np.sqrt(V / (V - 1) * np.sum((d - share * e) ** 2)) / e.sum())
+    share, se = _ratio(d, e)
     return {"share": share, "se": se}
 
 
