@@ -23,9 +23,8 @@ from pathlib import Path
 
 CODE = """
 import sys
-from mergeirl.config import load_config
-from mergeirl.pipeline import apply_demo_settings, demo
-cfg = apply_demo_settings(load_config())
+from mergeirl.pipeline import demo, demo_config
+cfg = demo_config()
 on = sys.argv[2] == "on"
 cfg["infer"]["second_process"] = on
 cfg["evaluate"]["second_process"] = on

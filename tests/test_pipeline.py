@@ -246,9 +246,13 @@ def test_demo_command_produces_the_report_and_the_model_matches_the_truth(tmp_pa
 
 def test_a_demo_config_file_changes_only_the_keys_it_sets(tmp_path):
     from mergeirl.config import load_config
-    from mergeirl.pipeline import DEMO_SETTINGS, apply_demo_settings, demo_config
+    from mergeirl.pipeline import DEMO_SETTINGS, demo_config
 
-    assert demo_config() == apply_demo_settings(load_config())
+    expected = load_config()  # the defaults with the demo's own settings, written out
+    expected["infer"]["beside"] = "thesis"
+    expected["infer"]["mcmc"]["warmup"] = 100
+    expected["evaluate"].update(refit_chains=2, refit_warmup=100, refit_draws=150)
+    assert demo_config() == expected
     f = tmp_path / "demo.toml"
     f.write_text("[infer.structured]\nhold_frames = 3\n[evaluate]\nrefit_draws = 50\n")
     cfg = demo_config(f)

@@ -171,19 +171,6 @@ DEMO_SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 
-def apply_demo_settings(cfg: dict[str, Any]) -> dict[str, Any]:
-    """``cfg`` (a loaded configuration) with :data:`DEMO_SETTINGS` merged in, table by table."""
-    def merge(into: dict[str, Any], values: dict[str, Any]) -> None:
-        for key, value in values.items():
-            if isinstance(value, dict):
-                merge(into.setdefault(key, {}), value)
-            else:
-                into[key] = value
-
-    merge(cfg, DEMO_SETTINGS)
-    return cfg
-
-
 def demo_config(path: Path | str | None = None,
                 overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The demo's configuration: the defaults with :data:`DEMO_SETTINGS`, then the TOML file
