@@ -11,7 +11,8 @@ Models and methods (``model``/``method`` of :class:`~mergeirl.inference.options.
 
 The algorithms: :mod:`.lw` (likelihood weighting, streamed and checkpointed), :mod:`.nuts`
 (one NUTS driver for every model), :mod:`.diagnostics` (R-hat, ESS, E-BFMI, face pattern),
-:mod:`.compare` (held-out comparison of numbers of sections), :mod:`.backends` (where work
+:mod:`.compare` (held-out comparison of numbers of sections), :mod:`.hold_frames` (the
+structured model's decision step chosen by leaving cells out), :mod:`.backends` (where work
 runs).  :func:`fit` works on arrays (a notebook user, or ``evaluate`` refitting on training
 vehicles); :func:`infer_run` reads and writes a run folder (the ``infer`` command, ``run``
 and ``demo``).  Every result has the interface of :class:`~.result.Posterior`.
