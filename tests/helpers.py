@@ -19,6 +19,22 @@ from mergeirl.statespace import StateSpace, thesis
 BOUNDS = [[0.0, 440.0], [440.0, 840.0], [840.0, 1200.0]]
 
 
+def scattered_mdp(relvel_edges: list[float], *, seed: int = 0, gamma: float = 0.9) -> MDP:
+    """A 3-gap-bin grid (gap edges 10, 20 ft) with the given relvel edges and 3 actions,
+    each (s, a) moving to 3 random states with Dirichlet(1) probabilities: a T with no
+    spatial structure, so that only the look-ahead links cells."""
+    ss = StateSpace(gap_edges=np.array([10.0, 20.0]), relvel_edges=np.asarray(relvel_edges),
+                    accel_edges=np.array([-1.0, 1.0]))
+    rng = np.random.default_rng(seed)
+    S, A = ss.n_states, ss.n_actions
+    T = np.zeros((S, A, S))
+    for s in range(S):
+        for a in range(A):
+            nxt = rng.choice(S, size=3, replace=False)
+            T[s, a, nxt] = rng.dirichlet(np.ones(3))
+    return MDP(T=T, statespace=ss, gamma=gamma)
+
+
 def synthetic_run(path: Path, *, seed: int = 0, n_vehicles: int = 40, frames: int = 120,
                   chains: bool = True, posterior: bool = True, sections: bool = True) -> dict:
     """A valid run folder of random arrays: trajectories sampled from known per-section

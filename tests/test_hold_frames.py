@@ -5,26 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers import scattered_mdp
 from mergeirl.errors import InputError
 from mergeirl.inference import hold_frames as hf
 from mergeirl.inference import structured as st
 from mergeirl.mdp import MDP, held
 from mergeirl.solve import softmax_policy
-from mergeirl.statespace import StateSpace
 
 
 def grid_mdp(seed: int = 0, gamma: float = 0.9) -> MDP:
-    """3 x 4 grid (12 states), 3 actions; each (s, a) moves to about 3 random states."""
-    ss = StateSpace(gap_edges=np.array([10.0, 20.0]), relvel_edges=np.array([-5.0, 0.0, 5.0]),
-                    accel_edges=np.array([-1.0, 1.0]))
-    rng = np.random.default_rng(seed)
-    S, A = ss.n_states, ss.n_actions
-    T = np.zeros((S, A, S))
-    for s in range(S):
-        for a in range(A):
-            nxt = rng.choice(S, size=3, replace=False)
-            T[s, a, nxt] = rng.dirichlet(np.ones(3))
-    return MDP(T=T, statespace=ss, gamma=gamma)
+    """3 x 4 grid (12 states), 3 actions; each (s, a) moves to 3 random states."""
+    return scattered_mdp([-5.0, 0.0, 5.0], seed=seed, gamma=gamma)
 
 
 def fixed(**kw) -> st.StructuredOptions:

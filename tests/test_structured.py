@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helpers import blas_thread_counts
+from helpers import blas_thread_counts, scattered_mdp
 from mergeirl.errors import InputError
 from mergeirl.inference import structured as st
 from mergeirl.mdp import MDP, held
@@ -25,16 +25,7 @@ PRIORS = ("exchangeable", "ordered")
 
 def tiny_mdp(seed: int = 0, gamma: float = 0.9) -> MDP:
     """3 x 3 grid (9 states), 3 actions, about 3 next states per (s, a)."""
-    ss = StateSpace(gap_edges=np.array([10.0, 20.0]), relvel_edges=np.array([-5.0, 5.0]),
-                    accel_edges=np.array([-1.0, 1.0]))
-    rng = np.random.default_rng(seed)
-    S, A = ss.n_states, ss.n_actions
-    T = np.zeros((S, A, S))
-    for s in range(S):
-        for a in range(A):
-            nxt = rng.choice(S, size=3, replace=False)
-            T[s, a, nxt] = rng.dirichlet(np.ones(3))
-    return MDP(T=T, statespace=ss, gamma=gamma)
+    return scattered_mdp([-5.0, 5.0], seed=seed, gamma=gamma)
 
 
 def tiny_counts(mdp: MDP, M: int = 2, seed: int = 1, per_state: int = 30,
