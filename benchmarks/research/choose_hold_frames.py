@@ -63,6 +63,17 @@ def score_design(design: gen.UnseenDesign, mdp: Any, b: Any, ks: list[int], seed
     return out
 
 
+def outer_design(truth: str, seed: int, vehicles: int) -> tuple[dict[str, Any],
+                                                                  gen.UnseenDesign]:
+    """``simulated_split``'s run and the benchmark's unseen-cell design on it (the outer
+    design: seeded as ``mergeirl evaluate`` draws it)."""
+    with tempfile.TemporaryDirectory() as d:
+        run = simulated_split(Path(d), truth, seed, vehicles)
+    design = gen.unseen_design(run["train"], run["test"], run["mdp"], run["truth"]["bounds"],
+                               seed=seed)
+    return run, design
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--truth", default="planning", choices=("planning", "myopic"))
@@ -73,11 +84,9 @@ def main() -> None:
     ap.add_argument("--outer", action="store_true", help="score the outer design as well")
     args = ap.parse_args()
     ks = [int(x) for x in args.hold_frames.split(",")]
-    with tempfile.TemporaryDirectory() as d:
-        run = simulated_split(Path(d), args.truth, args.seed, args.vehicles)
-    mdp, truth, train, test = run["mdp"], run["truth"], run["train"], run["test"]
+    run, outer = outer_design(args.truth, args.seed, args.vehicles)
+    mdp, truth = run["mdp"], run["truth"]
     b = truth["bounds"]
-    outer = gen.unseen_design(train, test, mdp, b, seed=args.seed)
     out: dict[str, Any] = {"truth": args.truth, "seed": args.seed, "hold_frames": ks,
                            "designs": {}}
     for inner_seed in (int(x) for x in args.inner_seeds.split(",")):

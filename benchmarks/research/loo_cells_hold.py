@@ -24,16 +24,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from action_prior_thin_data import simulated_split
+from choose_hold_frames import outer_design  # this folder: the same outer design
 
 from mergeirl import calibration
-from mergeirl import generalise as gen
 from mergeirl.inference import structured
 from mergeirl.inference.hold_frames import choose_hold_frames
 from mergeirl.inference.options import StructuredOptions
@@ -77,11 +74,8 @@ def main() -> None:
     ap.add_argument("--method", default="folds", choices=("folds", "loo"))
     ap.add_argument("--designs", type=int, default=5)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as d:
-        run = simulated_split(Path(d), args.truth, args.seed, args.vehicles)
-    mdp, truth, train, test = run["mdp"], run["truth"], run["train"], run["test"]
-    b = truth["bounds"]
-    kept = gen.unseen_design(train, test, mdp, b, seed=args.seed).kept
+    run, outer = outer_design(args.truth, args.seed, args.vehicles)
+    mdp, b, kept = run["mdp"], run["truth"]["bounds"], outer.kept
     S, A = mdp.n_states, mdp.n_actions
     N, n_traj = task_counts(kept, b, S, A)
     phi = calibration.dispersion(kept, b, S, A)["phi"]

@@ -120,7 +120,8 @@ def removed_cell_loglik(data: dict[str, np.ndarray], cells: np.ndarray, counts: 
 
 def _check(N: np.ndarray, candidates: Sequence[int], designs: int, share: float,
            opts: StructuredOptions) -> dict[int, StructuredOptions]:
-    """The options per candidate (each k checked as the option ``hold_frames`` is)."""
+    """The options per candidate (each k checked as the option ``hold_frames`` is), after
+    checking the other arguments."""
     if opts.scales != "fixed":
         raise InputError(f"scales = {opts.scales!r}: choosing hold_frames needs the Laplace "
                          "posterior of scales = \"fixed\"")
@@ -136,10 +137,6 @@ def _check(N: np.ndarray, candidates: Sequence[int], designs: int, share: float,
         raise InputError(f"share: {share!r}; give a share of the visited cells in (0, 1)")
     if N.ndim != 3:
         raise InputError(f"N: shape {N.shape}; expected (sections, states, actions)")
-    visited = int((N.sum(axis=-1) > 0).sum())
-    if visited < 2:
-        raise InputError(f"hold_frames: {visited} visited (section, state) cell(s); "
-                         "leaving cells out needs at least 2")
     return {k: per_k[k] for k in sorted(per_k)}
 
 
@@ -161,6 +158,9 @@ def choose_hold_frames(N: np.ndarray, n_traj: np.ndarray, mdp: MDP,
     A = N.shape[2]
     flat = N.reshape(-1, A)
     visited = np.flatnonzero(flat.sum(axis=1) > 0)
+    if visited.size < 2:
+        raise InputError(f"hold_frames: {visited.size} visited (section, state) cell(s); "
+                         "leaving cells out needs at least 2")
     size = int(min(visited.size - 1, max(1, round(share * visited.size))))
     draw = np.random.default_rng([seed, 17])
     sets = [np.sort(draw.choice(visited, size=size, replace=False)) for _ in range(designs)]
